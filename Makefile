@@ -1,0 +1,20 @@
+# The two commands of the README: `make render` and `make test`. Both set everything up first.
+PY := .venv/bin/python
+SCENE ?= scenes/lighthouse.xml
+OUT ?= out
+
+.PHONY: setup render test bench clean
+setup:
+	@bash scripts/setup.sh
+
+render: setup
+	$(PY) -m mitsuba_airlight compare $(SCENE) -o $(OUT)/lighthouse --force
+
+test: setup
+	$(PY) -m pytest -q tests
+
+bench: setup
+	$(PY) scripts/bench.py
+
+clean:
+	rm -rf $(OUT) .pytest_cache

@@ -13,9 +13,6 @@ __version__ = "0.1.0"
 #: plugin name -> (module inside mitsuba_airlight.integrators, class name)
 PLUGINS = {
     "airlight": ("airlight", "AirlightIntegrator"),
-    "equiangular": ("equiangular", "EquiangularIntegrator"),
-    "raymarch": ("raymarch", "RaymarchIntegrator"),
-    "floor": ("floor", "FloorIntegrator"),
 }
 
 _registered: set = set()
@@ -37,13 +34,18 @@ def register(variant: str | None = None) -> str:
     check_variant(variant)
     if variant in _registered:
         return variant
+    # The integrator classes derive from the *current* variant's mi.SamplingIntegrator: modules
+    # first imported under another variant are re-executed (shared base first).
+    import sys
+    reload = bool(_registered)
+    base = importlib.import_module(f"{__name__}.integrators.common")
+    if reload:
+        importlib.reload(base)
     for name, (module, cls) in PLUGINS.items():
-        try:
-            mod = importlib.import_module(f"{__name__}.integrators.{module}")
-        except ModuleNotFoundError as e:  # a plugin not written yet must not block the others
-            if e.name == f"{__name__}.integrators.{module}":
-                continue
-            raise
+        full = f"{__name__}.integrators.{module}"
+        mod = importlib.import_module(full)
+        if reload and full in sys.modules:
+            mod = importlib.reload(mod)
         klass = getattr(mod, cls)
         mi.register_integrator(name, (lambda k: (lambda props: k(props)))(klass))
     _registered.add(variant)

@@ -1,0 +1,105 @@
+"""The camera-ray walk shared by ``airlight`` and the baselines.
+
+Every integrator of this package computes the same light transport — single scattering in
+homogeneous media from point/spot lights, plus direct lighting of the first non-null surface — and
+differs only in how it integrates the in-scattered radiance along one medium segment. This base class
+walks the camera ray through null-BSDF medium boundaries (one segment per medium crossed), keeps the
+camera-side transmittance, asks the subclass for each segment's radiance
+(:meth:`AnalyticBase.segment_radiance`) and adds the surface term.
+"""
+from __future__ import annotations
+
+import drjit as dr
+import mitsuba as mi
+
+from ..scene import SceneModel, SceneError, medium_coefficients, transmittance, _is_null_bsdf
+
+
+class AnalyticBase(mi.SamplingIntegrator):
+    def __init__(self, props):
+        super().__init__(props)
+        self.hide_emitters = bool(props.get("hide_emitters", False))
+        self.max_crossings = int(props.get("max_crossings", 4))
+        self.unsupported = str(props.get("unsupported", "error"))
+        if self.unsupported not in ("error", "ignore"):
+            raise SceneError(f"{self.class_name_short()}: parameter 'unsupported' must be 'error' or "
+                             f"'ignore', got '{self.unsupported}'")
+        self._model = None
+        self._model_scene = None
+
+    @classmethod
+    def class_name_short(cls) -> str:
+        return cls.__name__.replace("Integrator", "").lower()
+
+    # -- scene model (validated once per scene; parameters are re-read at every render) --
+    def model(self, scene) -> SceneModel:
+        if self._model is None or self._model_scene is not scene:
+            self._model = SceneModel(scene, unsupported=self.unsupported)
+            self._model_scene = scene
+        return self._model
+
+    def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active):  # pragma: no cover
+        raise NotImplementedError
+
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        model = self.model(scene)
+        # re-validate parameters that params.update() may have changed
+        for mm in model.media:
+            mm.validate()
+        ray = mi.Ray3f(ray)
+        active = mi.Bool(active)
+        medium = mi.MediumPtr(medium) if medium is not None else dr.zeros(mi.MediumPtr)
+        L = mi.Spectrum(0.0)
+        T_cam = mi.Spectrum(1.0)
+        boundaries = any(sh.is_medium_transition() or _is_null_bsdf(sh.bsdf())
+                         for sh in scene.shapes())
+        n_iter = 1 + (self.max_crossings if boundaries else 0)
+        surface_si = dr.zeros(mi.SurfaceInteraction3f)
+        surface_medium = dr.zeros(mi.MediumPtr)
+        at_surface = mi.Bool(False)
+        for _ in range(n_iter):
+            si = scene.ray_intersect(ray, active)
+            t_end = dr.select(si.is_valid(), si.t, dr.inf)
+            for mm in model.media:
+                if not mm.lights:
+                    continue
+                in_m = active & (medium == mi.MediumPtr(mm.medium))
+                Ls = self.segment_radiance(mm, ray.o, ray.d, mi.Float(0.0), t_end,
+                                           ray.wavelengths, in_m)
+                L[in_m] += T_cam * Ls
+            has_m = active & (medium != None)
+            _, st = medium_coefficients(medium, ray.o, ray.wavelengths, has_m)
+            T_cam[has_m] *= dr.select(dr.isfinite(t_end), dr.exp(-st * dr.select(dr.isfinite(t_end), t_end, 0.0)), 0.0)
+            valid = active & si.is_valid()
+            bsdf = si.bsdf(ray)
+            passthrough = valid & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
+            hit_surface = valid & ~passthrough
+            surface_si[hit_surface] = si
+            surface_medium[hit_surface] = medium
+            at_surface |= hit_surface
+            transition = passthrough & si.is_medium_transition()
+            medium[transition] = si.target_medium(ray.d)
+            ray[passthrough] = si.spawn_ray(ray.d)
+            active = passthrough
+        L += T_cam * surface_direct(scene, model, surface_si, surface_medium, at_surface,
+                                    self.max_crossings if boundaries else 0)
+        return L, mi.Bool(True), []
+
+
+def surface_direct(scene, model, si, medium, active, crossings):
+    """Direct lighting of a surface from every point/spot light: BSDF × intensity / r² × the
+    transmittance of the light -> surface leg (shadow ray through null boundaries)."""
+    if not model.lights or not model.has_surfaces():
+        return mi.Spectrum(0.0)
+    ctx = mi.BSDFContext()
+    bsdf = si.bsdf()
+    total = mi.Spectrum(0.0)
+    for lm in model.lights:
+        ds, spec = lm.emitter.sample_direction(si, mi.Point2f(0.5), active)
+        ok = active & (ds.pdf > 0)
+        f = bsdf.eval(ctx, si, si.to_local(ds.d), ok)
+        shadow = si.spawn_ray(ds.d)
+        m0 = dr.select(si.is_medium_transition(), si.target_medium(ds.d), medium)
+        tr = transmittance(scene, shadow, m0, ds.dist * (1.0 - 1e-4), ok, crossings)
+        total += dr.select(ok, f * spec * tr, 0.0)
+    return total

@@ -1,0 +1,334 @@
+"""What the analytic model needs to know about a Mitsuba scene, shared by every integrator here.
+
+:class:`SceneModel` inspects a loaded scene once (which lights, which media, which light sits in which
+medium), validates it (clear :class:`SceneError` messages naming the plugin and parameter), and then,
+at every render, reads the *current* parameter values from the plugins themselves, so ``mi.traverse`` +
+``params.update()`` changes and gradients flow through.
+
+Per-ray helpers used by all integrators: :func:`medium_coefficients` (σ_s, σ_t of a medium pointer),
+:class:`LightModel.angular` (phase function × light intensity through Mitsuba's own ``eval_pdf`` and
+``sample_direction``), :func:`transmittance` (along a segment crossing null-BSDF medium boundaries),
+and :func:`surface_direct` (direct lighting at a surface from every point/spot light).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import List, Optional
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from . import angular
+
+#: most null-BSDF medium boundaries followed along one camera or shadow ray
+MAX_CROSSINGS = 8
+
+SUPPORTED_EMITTERS = ("PointLight", "SpotLight")
+ISOTROPIC = "IsotropicPhaseFunction"
+HG = "HGPhaseFunction"
+
+
+class SceneError(ValueError):
+    """The scene uses something the analytic model cannot represent, or invalid parameters."""
+
+
+def _name(obj) -> str:
+    i = obj.id() if hasattr(obj, "id") else ""
+    return f"'{i}' ({obj.class_name()})" if i else obj.class_name()
+
+
+def _values(x) -> np.ndarray:
+    try:
+        return np.atleast_1d(np.asarray(dr.detach(x).numpy() if hasattr(x, "numpy") else x, dtype=float)).ravel()
+    except Exception:
+        return np.atleast_1d(np.asarray(x, dtype=float)).ravel()
+
+
+def _is_null_bsdf(bsdf) -> bool:
+    return bsdf is not None and mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null) and \
+        bsdf.class_name() == "NullBSDF"
+
+
+# ------------------------------------------------------------------------------------------------
+# Media
+# ------------------------------------------------------------------------------------------------
+
+@dataclass
+class MediumModel:
+    medium: object
+    name: str
+    lights: list = field(default_factory=list)
+
+    @property
+    def phase(self):
+        return self.medium.phase_function()
+
+    @property
+    def isotropic(self) -> bool:
+        return self.phase.class_name() == ISOTROPIC
+
+    def hg_g(self) -> Optional[float]:
+        """HG asymmetry as a Python float (for the residual split), None for other phases."""
+        if self.phase.class_name() != HG:
+            return None
+        return float(_values(mi.traverse(self.phase)["g"])[0])
+
+    def params(self):
+        return mi.traverse(self.medium)
+
+    def grey(self) -> bool:
+        """σ_t equal in every channel (and not differentiated per channel): Ei terms once."""
+        p = self.params()
+        st = p["sigma_t.value.value"]
+        if dr.grad_enabled(st):
+            return False
+        v = _values(st)
+        return bool(np.all(v == v[0]))
+
+    def validate(self) -> None:
+        m = self.medium
+        if not m.is_homogeneous() or m.class_name() != "HomogeneousMedium":
+            raise SceneError(
+                f"airlight: medium {self.name} is not homogeneous; the analytic model supports only "
+                f"'homogeneous' media (heterogeneous media need volpath)")
+        p = self.params()
+        st = _values(p["sigma_t.value.value"]) if "sigma_t.value.value" in p else None
+        al = _values(p["albedo.value.value"]) if "albedo.value.value" in p else None
+        sc = float(_values(p["scale"])[0]) if "scale" in p else 1.0
+        if st is None or al is None:
+            raise SceneError(f"airlight: medium {self.name}: 'sigma_t' and 'albedo' must be constant "
+                             f"(uniform/rgb/spectrum values, not volume grids)")
+        if np.any(~np.isfinite(st)) or np.any(st < 0):
+            raise SceneError(f"airlight: medium {self.name}: sigma_t must be finite and >= 0, got {st.tolist()}")
+        if not np.isfinite(sc) or sc < 0:
+            raise SceneError(f"airlight: medium {self.name}: scale must be finite and >= 0, got {sc}")
+        if np.any(~np.isfinite(al)) or np.any(al < 0) or np.any(al > 1):
+            raise SceneError(f"airlight: medium {self.name}: albedo must lie in [0, 1], got {al.tolist()}")
+        g = self.hg_g()
+        if g is not None and not (-1.0 < g < 1.0):
+            raise SceneError(f"airlight: medium {self.name}: HG phase 'g' must satisfy |g| < 1, got {g}")
+
+
+def medium_coefficients(medium_ptr, p, wavelengths, active):
+    """(σ_s, σ_t) spectra of the medium behind each lane's pointer, at point ``p``."""
+    mei = dr.zeros(mi.MediumInteraction3f)
+    mei.p = p
+    mei.wavelengths = wavelengths
+    sigma_s, _, sigma_t = medium_ptr.get_scattering_coefficients(mei, active)
+    return sigma_s, sigma_t
+
+
+# ------------------------------------------------------------------------------------------------
+# Lights
+# ------------------------------------------------------------------------------------------------
+
+@dataclass
+class LightModel:
+    emitter: object
+    name: str
+    medium: Optional[object] = None     # the medium the light sits in (None: vacuum)
+
+    @property
+    def is_spot(self) -> bool:
+        return self.emitter.class_name() == "SpotLight"
+
+    def params(self):
+        return mi.traverse(self.emitter)
+
+    def position(self):
+        p = self.params()
+        if self.is_spot:
+            return p["to_world"].translation()
+        return mi.Point3f(p["position"])
+
+    def spot_axis(self):
+        return dr.normalize(self.params()["to_world"] @ mi.Vector3f(0, 0, 1))
+
+    def spot_angles(self):
+        """(cutoff, beam) in radians, as Python floats."""
+        p = self.params()
+        return (math.radians(float(_values(p["cutoff_angle"])[0])),
+                math.radians(float(_values(p["beam_width"])[0])))
+
+    def validate(self) -> None:
+        if self.is_spot:
+            cutoff, beam = self.spot_angles()
+            if beam > cutoff:
+                raise SceneError(
+                    f"airlight: spot light {self.name}: beam_width ({math.degrees(beam):g} deg) "
+                    f"must not exceed cutoff_angle ({math.degrees(cutoff):g} deg)")
+            if cutoff > math.pi / 2 + 1e-6:
+                raise SceneError(f"airlight: spot light {self.name}: cutoff_angle > 90 deg is not supported")
+            extra = [k for k in self.params().keys() if k.startswith("texture.") and k != "texture.value"]
+            if extra:
+                raise SceneError(f"airlight: spot light {self.name} is textured ({extra[0]}); only "
+                                 f"untextured spot lights are supported analytically")
+
+    def intensity_toward(self, x, wavelengths, active=True):
+        """Radiant intensity (W/sr) of the light toward point x (falloff included)."""
+        it = dr.zeros(mi.Interaction3f)
+        it.p = x
+        it.wavelengths = wavelengths
+        ds, spec = self.emitter.sample_direction(it, mi.Point2f(0.5), active)
+        return spec * dr.square(ds.dist)
+
+    def breakpoints(self, o, d):
+        """Ray parameters where f has kinks: the spot's cone edges (cutoff and beam)."""
+        if not self.is_spot:
+            return []
+        cutoff, beam = self.spot_angles()
+        p, axis = self.position(), self.spot_axis()
+        out = angular.cone_crossings(o, d, p, axis, math.cos(cutoff))
+        if beam < cutoff - 1e-7:
+            out += angular.cone_crossings(o, d, p, axis, math.cos(beam))
+        return out
+
+
+def phase_value(phase, d, x, to_light, wavelengths, active=True):
+    """Phase function value for light arriving from ``to_light`` and leaving toward ``-d``."""
+    mei = dr.zeros(mi.MediumInteraction3f)
+    mei.p = x
+    mei.wi = -d
+    mei.sh_frame = mi.Frame3f(mei.wi)
+    mei.wavelengths = wavelengths
+    ctx = mi.PhaseFunctionContext(None)
+    val, _ = phase.eval_pdf(ctx, mei, to_light, active)
+    return val
+
+
+def spectrum_channels(s) -> list:
+    """Channels of a Mitsuba Spectrum as a list of Float (1 for mono, 3 rgb, 4 spectral)."""
+    if isinstance(s, (mi.Float,)):
+        return [s]
+    return [s[i] for i in range(len(s))] if dr.size_v(s) != dr.Dynamic else [s]
+
+
+def spectrum_from_channels(ch):
+    S = mi.Spectrum
+    if dr.size_v(S) == 1 and len(ch) == 1:
+        return S(ch[0])
+    return S(*ch)
+
+
+# ------------------------------------------------------------------------------------------------
+# The scene model
+# ------------------------------------------------------------------------------------------------
+
+class SceneModel:
+    def __init__(self, scene, unsupported: str = "error"):
+        self.scene = scene
+        self.lights: List[LightModel] = []
+        self.ignored: List[str] = []
+        for e in scene.emitters():
+            if e.class_name() not in SUPPORTED_EMITTERS:
+                msg = (f"airlight: emitter {_name(e)} is not supported: the analytic model handles "
+                       f"'point' and 'spot' lights only (area lights, environment maps, directional "
+                       f"and textured lights need volpath); set the integrator parameter "
+                       f"unsupported=\"ignore\" to render without it")
+                if unsupported == "ignore":
+                    self.ignored.append(_name(e))
+                    continue
+                raise SceneError(msg)
+            lm = LightModel(e, _name(e))
+            lm.validate()
+            self.lights.append(lm)
+        # media: the sensor's and every shape's interior/exterior
+        media = []
+        for sensor in scene.sensors():
+            m = sensor.get_medium()
+            if m is not None:
+                media.append(m)
+        for sh in scene.shapes():
+            if sh.is_emitter():
+                pass
+            for m in (sh.interior_medium(), sh.exterior_medium()):
+                if m is not None:
+                    media.append(m)
+        self.media: List[MediumModel] = []
+        for m in media:
+            if not any(mm.medium is m or mm.medium.ptr == m.ptr for mm in self.media) if hasattr(m, "ptr") \
+                    else not any(mm.medium is m for mm in self.media):
+                mm = MediumModel(m, _name(m))
+                mm.validate()
+                self.media.append(mm)
+        self.camera_medium = scene.sensors()[0].get_medium() if scene.sensors() else None
+        self._assign_lights()
+
+    def medium_model(self, m) -> Optional[MediumModel]:
+        for mm in self.media:
+            if mm.medium is m or (hasattr(m, "ptr") and mm.medium.ptr == m.ptr):
+                return mm
+        return None
+
+    def _assign_lights(self) -> None:
+        """Find the medium each light sits in by casting rays from it to the nearest boundary."""
+        dirs = [(0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0),
+                (0.0, 0.0, -1.0), (-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.577, 0.577, 0.577)]
+        for lm in self.lights:
+            p = lm.position()
+            found, medium = False, None
+            for dv in dirs:
+                ray = mi.Ray3f(p, mi.Vector3f(*dv))
+                si = self.scene.ray_intersect(ray)
+                if not bool(dr.all(si.is_valid())):
+                    continue
+                if bool(dr.all(si.is_medium_transition())):
+                    leaving = float(_values(dr.dot(si.n, ray.d))[0]) > 0
+                    sh = si.shape
+                    target = si.target_medium(-ray.d)  # the side the ray came from
+                    ms = [mm for mm in self.media
+                          if bool(dr.all(target == mi.MediumPtr(mm.medium)))]
+                    medium = ms[0].medium if ms else None
+                    found = True
+                    break
+            if not found:
+                medium = self.camera_medium
+            lm.medium = medium
+            mm = self.medium_model(medium) if medium is not None else None
+            if mm is not None:
+                mm.lights.append(lm)
+        for lm in self.lights:
+            if lm.medium is None and self.media:
+                raise SceneError(
+                    f"airlight: light {lm.name} is outside every participating medium; the analytic "
+                    f"model needs each light inside the medium it lights (its light would reach the fog "
+                    f"only through a medium boundary)")
+
+    def has_surfaces(self) -> bool:
+        return any(not _is_null_bsdf(sh.bsdf()) for sh in self.scene.shapes())
+
+
+# ------------------------------------------------------------------------------------------------
+# Transport helpers shared by the integrators
+# ------------------------------------------------------------------------------------------------
+
+def transmittance(scene, ray, medium, t_max, active, crossings: int = MAX_CROSSINGS):
+    """Transmittance (Spectrum) along ``ray`` (unit direction) up to distance ``t_max``, starting
+    in ``medium`` and passing through at most ``crossings`` null-BSDF medium boundaries; 0 where a
+    non-null surface blocks the way. Unrolled in Python (not a symbolic loop) so that both AD
+    modes differentiate through it."""
+    tr = mi.Spectrum(1.0)
+    ray = mi.Ray3f(ray)
+    remaining = mi.Float(t_max)
+    medium = mi.MediumPtr(medium)
+    active = mi.Bool(active)
+    for _ in range(1 + crossings):
+        si = scene.ray_intersect(ray, active)
+        hit = active & si.is_valid() & (si.t < remaining)
+        seg = dr.select(hit, si.t, remaining)
+        has_m = active & (medium != None)
+        _, st = medium_coefficients(medium, ray.o, ray.wavelengths, has_m)
+        tr[has_m] *= dr.exp(-st * seg)
+        through = hit & mi.has_flag(si.bsdf(ray).flags(), mi.BSDFFlags.Null)
+        tr[hit & ~through] = 0.0
+        medium[through & si.is_medium_transition()] = si.target_medium(ray.d)
+        remaining[through] = remaining - si.t
+        ray[through] = si.spawn_ray(ray.d)
+        active &= through
+    # past the last allowed crossing: the rest of the way in the current medium, unchecked
+    has_m = active & (medium != None)
+    _, st = medium_coefficients(medium, ray.o, ray.wavelengths, has_m)
+    tr[has_m] *= dr.exp(-st * remaining)
+    return tr

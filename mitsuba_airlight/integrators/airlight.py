@@ -81,7 +81,7 @@ class AirlightIntegrator(AnalyticBase):
         if self.degree < 0 or self.degree > 32:
             raise SceneError(f"airlight: parameter 'degree' must lie in [0, 32], got {self.degree}")
 
-    def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active):
+    def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active, sampler=None):
         """Single scattering from the lights of medium ``mm`` along [t_a, t_b] of ray (o, d)."""
         sigma_s, sigma_t = medium_coefficients(mi.MediumPtr(mm.medium), o, wavelengths, active)
         grey = mm.grey()

@@ -38,7 +38,7 @@ class AnalyticBase(mi.SamplingIntegrator):
             self._model_scene = scene
         return self._model
 
-    def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active):  # pragma: no cover
+    def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active, sampler):  # pragma: no cover
         raise NotImplementedError
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
@@ -65,7 +65,7 @@ class AnalyticBase(mi.SamplingIntegrator):
                     continue
                 in_m = active & (medium == mi.MediumPtr(mm.medium))
                 Ls = self.segment_radiance(mm, ray.o, ray.d, mi.Float(0.0), t_end,
-                                           ray.wavelengths, in_m)
+                                           ray.wavelengths, in_m, sampler)
                 L[in_m] += T_cam * Ls
             has_m = active & (medium != None)
             _, st = medium_coefficients(medium, ray.o, ray.wavelengths, has_m)

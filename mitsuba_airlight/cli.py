@@ -69,7 +69,8 @@ def cmd_compare(args) -> int:
         raise CliError(f"impossible time budget --seconds {args.seconds}: must be positive")
     compare(args.scene, spp=args.spp, seconds=args.seconds, out_dir=args.output, force=args.force,
             res=args.res, integrator=_integrator(args) or "airlight", repeats=args.repeats, seed=args.seed,
-            exposure=_exposure(args), progress=not args.quiet, params=_pairs(args.define, "scene parameter"))
+            exposure=_exposure(args), progress=not args.quiet, params=_pairs(args.define, "scene parameter"),
+            passes=args.passes)
     return 0
 
 
@@ -146,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", default=None, metavar="DIR",
                    help="output directory (default out/SCENE; created if missing)")
     s.add_argument("--repeats", type=int, default=3, help="timed repeats of the analytic render (default 3)")
+    s.add_argument("--passes", type=int, default=None,
+                   help="volpath passes for the standard error (default: 16, or one per spp if fewer)")
     s.set_defaults(func=cmd_compare)
     return p
 

@@ -1,0 +1,43 @@
+<?xml version="1.0" encoding="utf-8"?>
+<!-- Hard case: optically THICK fog. sigma_t = 0.5 x scale 4 = 2 /m, the point light 10 m ahead: optical depth 20 from
+     the camera to the light (transmittance 2e-9), and far more for off-axis paths (e^{-H v} leaves the
+     float32 range). Isotropic phase; camera in the fog. The image is a faint, wide glow: set the
+     exposure automatically (the default) or by hand with the exposure option. -->
+<scene version="3.0.0">
+    <default name="spp" value="64"/>
+    <default name="res_x" value="256"/>
+    <default name="res_y" value="256"/>
+    <default name="sigma_t" value="0.5"/>
+    <default name="scale" value="4"/>
+    <default name="albedo" value="0.95"/>
+    <default name="intensity" value="1000"/>
+
+    <integrator type="airlight"/>
+
+    <medium type="homogeneous" id="fog">
+        <rgb name="sigma_t" value="$sigma_t"/>
+        <rgb name="albedo" value="$albedo"/>
+        <float name="scale" value="$scale"/>
+        <phase type="isotropic"/>
+    </medium>
+
+    <sensor type="perspective" id="sensor">
+        <ref id="fog" name="medium"/>
+        <float name="fov" value="60"/>
+        <transform name="to_world">
+            <lookat origin="0, 0, 10" target="0, 0, 0" up="0, 1, 0"/>
+        </transform>
+        <sampler type="independent">
+            <integer name="sample_count" value="$spp"/>
+        </sampler>
+        <film type="hdrfilm">
+            <integer name="width" value="$res_x"/>
+            <integer name="height" value="$res_y"/>
+        </film>
+    </sensor>
+
+    <emitter type="point" id="lamp">
+        <point name="position" x="0" y="0" z="0"/>
+        <rgb name="intensity" value="$intensity"/>
+    </emitter>
+</scene>

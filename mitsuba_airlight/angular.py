@@ -32,6 +32,7 @@ Regions for :math:`\tilde\imath_k(x)`, :math:`k = 0..K` (float32, checked agains
 from __future__ import annotations
 
 import functools
+import math
 
 import drjit as dr
 import numpy as np
@@ -69,9 +70,14 @@ def scaled_sph_bessel_i(x, K: int):
     r""":math:`\tilde\imath_k(x) = e^{-x} i_k(x)` for k = 0..K, x >= 0 (a list of K+1 arrays)."""
     F = type(x)
     xs = dr.maximum(x, 1e-30)
-    # i~_0 = e^{-x} sinh(x)/x ; written with expm1-like care: for tiny x use the series 1 - x + 2x^2/3
+    # i~_0 = e^{-x} sinh(x)/x = (1 - e^{-y})/y, y = 2x; below y = 1/2 the difference cancels, so
+    # use its Taylor series sum_k (-y)^k/(k+1)! (9 terms: truncation < 1e-9 there)
     e2 = dr.exp(-2.0 * xs)
-    i0 = dr.select(xs < 1e-3, 1.0 - xs + (2.0 / 3.0) * xs * xs, (1.0 - e2) / (2.0 * xs))
+    y = 2.0 * xs
+    series = F(1.0 / math.factorial(10))
+    for k in range(8, -1, -1):
+        series = dr.fma(series, -y, 1.0 / math.factorial(k + 1))
+    i0 = dr.select(y < 0.5, series, (1.0 - e2) / y)
     out = [i0]
     if K == 0:
         return out
@@ -129,7 +135,7 @@ def hg(mu, g: float):
 
 def spot_falloff(cos_theta, cutoff: float, beam: float):
     """Mitsuba's spot falloff: 1 inside ``beam`` (radians), linear in angle to 0 at ``cutoff``."""
-    theta = dr.acos(dr.clamp(cos_theta, -1.0, 1.0))
+    theta = dr.acos(dr.clip(cos_theta, -1.0, 1.0))
     lin = (cutoff - theta) / max(cutoff - beam, 1e-12)
     return dr.select(theta <= beam, 1.0, dr.select(theta < cutoff, lin, 0.0))
 

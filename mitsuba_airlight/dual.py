@@ -67,14 +67,17 @@ import drjit as dr
 from . import angular
 from .special import e1_scaled
 
-#: relative floor on the light–ray distance h (as a fraction of |p - o| + 1e-3)
-H_EPS = 1e-6
+#: relative floor on the light–ray distance h (as a fraction of |p - o| + 1e-3): L ~ 1/h
+H_EPS = 1e-9
 #: optical range of the far-half Bessel piece: e^{-30} of the integrand is dropped beyond it
 X_RANGE = 30.0
 #: largest v of the far-half Bessel piece (beyond: Gauss in w)
 V_CAP = 3.0
 #: segments shorter than SHORT * (|t_h| + h + segment scale) use a Gauss rule instead of differences
 SHORT = 1e-3
+#: a light closer than ALIGNED x (its distance to the segment) to the ray line, outside the segment,
+#: is integrated by a Gauss rule (see _short_fix)
+ALIGNED = 1e-3
 #: HG lobes with |g| above this get a residual breakpoint at their peak
 G_SPLIT = 0.5
 
@@ -282,11 +285,22 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
     ok_n = dvn > 1e-7
     r1 = [dr.select(ok_n, (fn - fa) / dr.select(ok_n, dvn, 1.0), 0.0) for fa, fn in zip(f_a, f_n)]
     r0 = [fa - s * v_a for fa, s in zip(f_a, r1)]
-    # far line l(w) = s0 + s1 w through (w_f, f_f), (w_b, f_b)
-    dwf = w_b - w_f
+    # The far half's residual is integrated exactly (in v) on [v_f, v_top] and by Gauss in w
+    # beyond; v_top is where e^{-H_min (v - v_f)} has fallen by e^{-X_RANGE} (or v = V_CAP).
+    H_min = medium.sigma_t[0]
+    for st_ in medium.sigma_t[1:]:
+        H_min = dr.minimum(H_min, st_)
+    H_min = dr.maximum(H_min * geo.h, 1e-30)
+    v_top = dr.minimum(dr.minimum(v_b, v_f + X_RANGE / H_min), dr.maximum(v_f, V_CAP))
+    w_T = -1.0 / v_top
+    f_T = angular_fn(*geo.point_v(v_top)[2:])
+    # far line l(w) = s0 + s1 w through (w_f, f_f), (w_T, f_T): not through w_b, where a
+    # backward HG lobe peaks (a line through the peak would leave a huge, badly fitted residual)
+    dwf = w_T - w_f
     ok_f = dwf > 1e-7
-    s1 = [dr.select(ok_f, (fb - ff) / dr.select(ok_f, dwf, 1.0), 0.0) for ff, fb in zip(f_f, f_b)]
+    s1 = [dr.select(ok_f, (ft - ff) / dr.select(ok_f, dwf, 1.0), 0.0) for ff, ft in zip(f_f, f_T)]
     s0 = [ff - s * w_f for ff, s in zip(f_f, s1)]
+    R_b = [(fb - (a + b * w_b)) / (1.0 + w_b * w_b) for fb, a, b in zip(f_b, s0, s1)]
 
     # --- breakpoints of the residual pieces (in v, sorted; -1 = none), per half ---
     bps = []
@@ -299,7 +313,8 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
         # the lobe's angular width in v (or w); a forward lobe peaks at v -> 0 (near half), a
         # backward one at w -> 0 (far half, v -> inf)
         width = (1.0 - abs(peak_g)) / (1.0 + abs(peak_g))
-        for k in (1.0, 4.0):
+        ladder = [k for k in (1.0, 4.0, 16.0, 64.0) if k == 1.0 or k * width < 0.5]
+        for k in ladder:
             if peak_g > 0:
                 bps_near.append(dr.full(F, k * width, dr.width(geo.h)))
             else:
@@ -333,11 +348,10 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
 
         near_res = _residual_v(geo, st, H, angular_fn, K, v_a, v_n, bps_near,
                                lambda v, c: r0[c] + r1[c] * v, nc)
-        v_top = dr.minimum(dr.minimum(v_b, v_f + X_RANGE / Hc), dr.maximum(v_f, V_CAP))
         far_res_v = _residual_v(geo, st, H, angular_fn, K, v_f, v_top, bps_far,
                                 lambda v, c: s0[c] - s1[c] / v, nc)
-        far_res_w = _residual_w(geo, st, angular_fn, K, -1.0 / v_top, w_b, bps_far,
-                                lambda w, c: s0[c] + s1[c] * w, nc)
+        far_res_w = _residual_w(geo, st, H, angular_fn, K, w_T, w_b, bps_far,
+                                lambda w, c: s0[c] + s1[c] * w, R_b, T_b, je_b, nc)
         for c in (range(nc) if medium.grey else [gi]):
             lin = r0[c] * dI0 + r1[c] * dI1 + s0[c] * dJ0 + s1[c] * dJ1
             resid = dr.select(has_near, near_res[c], 0.0) \
@@ -354,7 +368,7 @@ def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc):
     """Sum over the pieces of [v_lo, v_hi] (split at bps) of int e^{-Hv}(f-l)/(1+v^2) dv,
     times e^{-sigma_t t_h} (carried by T at each piece's low end)."""
     F = type(geo.h)
-    edges = [v_lo] + [dr.clamp(b, v_lo, v_hi) for b in bps] + [v_hi]
+    edges = [v_lo] + [dr.clip(b, v_lo, v_hi) for b in bps] + [v_hi]
     tau = angular.nodes(K)
     out = [F(0.0) for _ in range(nc)]
     for lo, hi in zip(edges[:-1], edges[1:]):
@@ -377,14 +391,20 @@ def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc):
     return out
 
 
-def _residual_w(geo, sigma_t, angular_fn, K, w_lo, w_hi, bps, line, nc):
-    """Gauss–Legendre in w of T(t) (f - l)/(1+w^2) on [w_lo, w_hi] (the far tail)."""
+def _residual_w(geo, sigma_t, H, angular_fn, K, w_lo, w_hi, bps, line, R_b, T_b, s_b, nc):
+    """Gauss–Legendre in w of T(t) R(w), R = (f - l)/(1+w^2), on [w_lo, w_hi] (the far tail),
+    split at ``bps``. On the last piece (touching w_hi, where e^{H/w} steps to 0 as w -> 0 in thin
+    media) the residual's end value R_b is integrated exactly,
+    int e^{H/w} dw = [e^{H/w}(w + H s(Hv))] (s(x) = e^x E1(x), ``s_b`` = s(H v_b)), and the Gauss
+    rule only sees R - R_b, which vanishes where the step is."""
     F = type(geo.h)
     bw = [dr.select(b > 0, -1.0 / dr.maximum(b, 1e-30), -2.0) for b in bps]
-    edges = [w_lo] + [dr.clamp(b, w_lo, w_hi) for b in bw] + [w_hi]
+    edges = [w_lo] + [dr.clip(b, w_lo, w_hi) for b in bw] + [w_hi]
     tau, wts = angular.gauss_legendre(K + 1)
     out = [F(0.0) for _ in range(nc)]
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    n_pieces = len(edges) - 1
+    for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        last = i == n_pieces - 1
         delta = 0.5 * (hi - lo)
         c = 0.5 * (hi + lo)
         for tj, wj in zip(tau, wts):
@@ -394,7 +414,17 @@ def _residual_w(geo, sigma_t, angular_fn, K, w_lo, w_hi, bps, line, nc):
             fv = angular_fn(wl, mu)
             inv = 1.0 / (1.0 + w * w)
             for ch in range(nc):
-                out[ch] += dr.select(delta > 0, (float(wj) * delta) * T * (fv[ch] - line(w, ch)) * inv, 0.0)
+                R = (fv[ch] - line(w, ch)) * inv
+                if last:
+                    R = R - R_b[ch]
+                out[ch] += dr.select(delta > 0, (float(wj) * delta) * T * R, 0.0)
+        if last:
+            Hc = dr.maximum(H, 1e-30)
+            v_lo = -1.0 / dr.minimum(lo, -1e-30)
+            T_lo = dr.exp(-sigma_t * (geo.point_w(lo)[0] + geo.r(geo.point_w(lo)[0])))
+            B0 = T_b * (w_hi + Hc * s_b) - T_lo * (lo + Hc * _s1(Hc * v_lo))
+            for ch in range(nc):
+                out[ch] += dr.select(delta > 0, R_b[ch] * B0, 0.0)
     return out
 
 
@@ -410,18 +440,31 @@ def _sort(xs: list) -> list:
 
 
 def _short_fix(out, geo, t_a, t_b, medium, angular_fn):
-    """Replace the endpoint-difference result by a 4-point Gauss rule on very short segments."""
+    """Where the endpoint differences cancel catastrophically, use a Gauss rule instead.
+
+    * ``short``: a segment shorter than :data:`SHORT` times its distance scale; Gauss–Legendre in t.
+    * ``aligned``: the light lies near the ray *line* (h < :data:`ALIGNED` × its distance to the
+      segment) but outside the segment: every endpoint term is ~π/2 and their difference is lost
+      to rounding. The integrand is smooth in s = 1/|t - t_h| (dt/r² ≈ ds), so 8 Gauss points in s
+      are exact to float rounding (this also covers t_b = ∞: s runs to 0).
+    """
     F = type(geo.h)
     length = t_b - t_a
     scale = dr.abs(geo.t_h - t_a) + geo.h
     short = dr.isfinite(t_b) & (length < SHORT * scale)
-    if dr.none(short) if dr.width(short) == 1 else False:
-        return out
-    tau, wts = angular.gauss_legendre(4)
-    L = dr.select(short, length, 0.0)
+    near_side = t_b < geo.t_h
+    far_side = t_a > geo.t_h
+    dist = dr.select(near_side, geo.t_h - t_b, t_a - geo.t_h)
+    aligned = ~short & (near_side | far_side) & (geo.h < ALIGNED * dist)
+    # s-range: near side s = 1/(t_h - t) on [1/(t_h - t_a), 1/(t_h - t_b)]; far side s = 1/(t - t_h)
+    # on [1/(t_b - t_h), 1/(t_a - t_h)] (0 for t_b = inf)
+    s_lo = dr.select(near_side, 1.0 / dr.maximum(geo.t_h - t_a, 1e-30),
+                     dr.select(dr.isfinite(t_b), 1.0 / dr.maximum(t_b - geo.t_h, 1e-30), 0.0))
+    s_hi = dr.select(near_side, 1.0 / dr.maximum(geo.t_h - t_b, 1e-30),
+                     1.0 / dr.maximum(t_a - geo.t_h, 1e-30))
     acc = [F(0.0) for _ in out]
-    for tj, wj in zip(tau, wts):
-        t = t_a + 0.5 * L * (1.0 + float(tj))
+
+    def add(t, weight, mask):
         x = geo.o + t * geo.d
         to_l = geo.p - x
         r = dr.norm(to_l)
@@ -430,5 +473,72 @@ def _short_fix(out, geo, t_a, t_b, medium, angular_fn):
         fv = angular_fn(wl, mu)
         for c, ss in enumerate(medium.sigma_s):
             st = medium.sigma_t[0 if medium.grey else c]
-            acc[c] += float(wj) * 0.5 * L * ss * fv[c] * dr.exp(-st * (t + r)) / (r * r)
-    return [dr.select(short, a, o) for a, o in zip(acc, out)]
+            acc[c] += dr.select(mask, weight * ss * fv[c] * dr.exp(-st * (t + r)) / (r * r), 0.0)
+
+    tau, wts = angular.gauss_legendre(4)
+    L = dr.select(short, length, 0.0)
+    for tj, wj in zip(tau, wts):
+        add(t_a + 0.5 * L * (1.0 + float(tj)), float(wj) * 0.5 * L, short)
+    tau, wts = angular.gauss_legendre(8)
+    hs = 0.5 * (s_hi - s_lo)
+    for tj, wj in zip(tau, wts):
+        sv = dr.maximum(s_lo + hs * (1.0 + float(tj)), 1e-30)
+        t = dr.select(near_side, geo.t_h - 1.0 / sv, geo.t_h + 1.0 / sv)
+        add(t, float(wj) * hs / (sv * sv), aligned)
+    return [dr.select(short | aligned, a, o) for a, o in zip(acc, out)]
+
+
+# --------------------------------------------------------------------------------------------
+# A numpy front end (tests, benchmarks, the float64 path)
+# --------------------------------------------------------------------------------------------
+
+def evaluate_numpy(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g: float = 0.0, spot=None,
+                   degree: int = 8, reduced: bool = True, double: bool = False,
+                   isotropic_path: bool = True):
+    """Evaluate the core on N rays given as numpy arrays, with closed-form angular functions.
+
+    ``o, d, p``: (N, 3); ``t_a, t_b, sigma_t, sigma_s, intensity``: (N,) or scalars (``t_b`` may be
+    inf); ``g``: HG asymmetry (0 = isotropic), ``spot``: None or ``(axis (N,3), cutoff_deg,
+    beam_deg)``. ``double`` runs the same Dr.Jit code in float64 (to separate formula error from
+    float32 rounding). Returns a float64 numpy array (N,).
+    """
+    import numpy as np
+    from drjit.llvm.ad import Float, Float64, Array3f, Array3f64
+    F, A3 = (Float64, Array3f64) if double else (Float, Array3f)
+    o, d, p = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (o, d, p))
+    n = max(len(o), len(d), len(p))
+
+    def arr(x):
+        return F(np.broadcast_to(np.asarray(x, dtype=float), (n,)).copy())
+
+    def vec(x):
+        x = np.broadcast_to(x, (n, 3))
+        return A3(*(F(x[:, k].copy()) for k in range(3)))
+
+    O, D, P = vec(o), vec(d), vec(p)
+    med = Medium([arr(sigma_t)], [arr(sigma_s)])
+    I = arr(intensity)
+    if g == 0.0 and spot is None and isotropic_path:
+        L = inscatter_isotropic(O, D, arr(t_a), arr(t_b), P, med, [I])[0]
+    else:
+        if spot is not None:
+            axis, cutoff, beam = spot
+            AX = vec(np.asarray(axis, dtype=float))
+            cut, bm = math.radians(cutoff), math.radians(beam)
+
+        def fn(wl, mu):
+            val = angular.hg(mu, g) * I
+            if spot is not None:
+                val = val * angular.spot_falloff(dr.dot(wl, AX), cut, bm)
+            return [val]
+
+        bp = None
+        if spot is not None:
+            def bp(geo):
+                out = angular.cone_crossings(O, D, P, AX, math.cos(cut))
+                if bm < cut:
+                    out += angular.cone_crossings(O, D, P, AX, math.cos(bm))
+                return out
+        L = inscatter(O, D, arr(t_a), arr(t_b), P, med, fn, degree=degree, reduced=reduced,
+                      breakpoints=bp, peak_g=g if g != 0.0 else None)[0]
+    return np.asarray(L.numpy(), dtype=float)

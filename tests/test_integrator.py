@@ -1,0 +1,149 @@
+"""The airlight integrator against Mitsuba's volpath (max_depth=2) and the golden rays.
+
+Statistical agreement: volpath renders in 16 independent passes give a per-pixel standard error
+(a t-statistic with 15 degrees of freedom: P(|t| > 4) ≈ 0.1 %); airlight's own pixel-jitter noise is
+estimated the same way and added in quadrature. Each scene must agree to 4σ on ≥ 99 % of pixels and in
+the image mean within 0.5 % (checked against the mean's own standard error).
+"""
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import mitsuba_airlight
+from mitsuba_airlight.render import render
+
+import golden
+
+mi.set_variant("llvm_ad_rgb")
+mitsuba_airlight.register()
+
+T = mi.ScalarTransform4f
+
+
+def fog(sigma_t=0.3, albedo=0.8, g=0.0):
+    st = sigma_t if isinstance(sigma_t, (list, tuple)) else [sigma_t] * 3
+    return {"type": "homogeneous", "sigma_t": {"type": "rgb", "value": st}, "albedo": albedo,
+            "phase": {"type": "hg", "g": g} if g else {"type": "isotropic"}}
+
+
+def camera(res=24, medium=True, origin=(0, 0.3, 5), target=(0, 0, 0), fov=55):
+    cam = {"type": "perspective", "fov": fov, "to_world": T().look_at(origin, target, [0, 1, 0]),
+           "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
+           "sampler": {"type": "independent", "sample_count": 16}}
+    if medium:
+        cam["medium"] = {"type": "ref", "id": "fog"}
+    return cam
+
+
+def floor(y=-1.0):
+    return {"type": "rectangle", "to_world": T().translate([0, y, 0]).rotate([1, 0, 0], -90).scale(6),
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.6, 0.6, 0.6]}}}
+
+
+SCENES = {
+    "camera_in_fog": lambda: {"fog": fog(0.3), "sensor": camera(),
+                              "light": {"type": "point", "position": [0.4, 0.2, 0], "intensity": 3.0}},
+    "hg_0.7": lambda: {"fog": fog(0.25, g=0.7), "sensor": camera(),
+                       "light": {"type": "point", "position": [0.3, 0.1, -0.5], "intensity": 3.0}},
+    "spot_floor": lambda: {
+        "fog": fog(0.2, g=0.3), "sensor": camera(), "floor": floor(),
+        "spot": {"type": "spot", "to_world": T().look_at([0, 1.5, 0], [0.3, -1, 0], [0, 0, 1]),
+                 "intensity": 8.0, "cutoff_angle": 30, "beam_width": 20}},
+    "chromatic": lambda: {
+        "fog": fog([0.15, 0.3, 0.5], albedo=0.9), "sensor": camera(), "floor": floor(),
+        "a": {"type": "point", "position": [-0.8, 0.2, 0], "intensity": {"type": "rgb", "value": [3, 1.5, 0.5]}},
+        "b": {"type": "point", "position": [0.8, 0.0, 0.5], "intensity": {"type": "rgb", "value": [0.5, 1.5, 3]}}},
+    "fog_box_null_boundary": lambda: {
+        "fog": fog(0.8), "sensor": camera(medium=False, origin=(0, 1.5, 5)),
+        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}},
+        "light": {"type": "point", "position": [0.2, 0.1, 0.1], "intensity": 2.0}},
+}
+
+
+def load(name, integrator):
+    d = {"type": "scene", **SCENES[name](), "integrator": integrator}
+    return mi.load_dict(d)
+
+
+def assert_agrees(name, a, v):
+    A, V = a.image, v.image
+    assert np.all(np.isfinite(A)) and np.all(A >= 0)
+    sigma = np.sqrt(v.stderr ** 2 + a.stderr ** 2)
+    floor_ = 1e-6 * V.max()
+    ok = np.all(np.abs(A - V) <= 4 * sigma + floor_, axis=-1)
+    assert ok.mean() >= 0.99, (name, ok.mean())
+    se_mean = math.sqrt(float(np.sum(sigma ** 2))) / sigma.size
+    diff = abs(A.mean() - V.mean())
+    assert diff <= 0.005 * V.mean() or diff <= 4 * se_mean, (name, A.mean(), V.mean(), se_mean)
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_agrees_with_volpath(name):
+    a = render(load(name, {"type": "airlight"}), spp=64, passes=8, progress=False)
+    v = render(load(name, {"type": "volpath", "max_depth": 2}), spp=16 * 256, passes=16,
+               progress=False)
+    assert_agrees(name, a, v)
+
+
+def test_golden_rays_through_integrator_sample():
+    """integrator.sample on the golden rays (camera in unbounded fog, no surfaces)."""
+    cases = [c for c in golden.load_cases() if c["t_max"] is None]
+    errs = []
+    for c in cases:
+        light = {"type": "point", "position": c["light"]["pos"], "intensity": c["light"]["intensity"]}
+        if "axis" in c["light"]:
+            p = np.array(c["light"]["pos"])
+            light = {"type": "spot", "intensity": c["light"]["intensity"],
+                     "cutoff_angle": c["light"]["cutoff"], "beam_width": c["light"]["beam"],
+                     "to_world": T().look_at(p, p + np.array(c["light"]["axis"]), [0.3, 0.7, 0.1])}
+        albedo = c["sigma_s"] / c["sigma_t"]
+        scene = mi.load_dict({"type": "scene", "fog": fog(1.0, albedo=albedo, g=c["g"]),
+                              "sensor": camera(res=4), "light": light})
+        # sigma_t above 1 is not accepted by an rgb spectrum: use scale
+        params = mi.traverse(scene)
+        params["fog.scale"] = c["sigma_t"]
+        params.update()
+        integ = mi.load_dict({"type": "airlight"})
+        ray = mi.Ray3f(mi.Point3f(*c["o"]), dr.normalize(mi.Vector3f(*c["d"])))
+        sampler = mi.load_dict({"type": "independent"})
+        sampler.seed(0, 1)
+        L, valid, _ = integ.sample(scene, sampler, ray, scene.sensors()[0].get_medium(), True)
+        got = float(L[0][0])
+        from test_dual import ref_f32
+        ref = ref_f32(c)
+        errs.append((c["kind"], c["g"], abs(got - ref) / ref))
+    for kind, g, e in errs:
+        bound = 1e-4 if (g == 0 and kind != "spot") else (1e-3 if abs(g) <= 0.9 else 1e-2)
+        assert e <= bound, (kind, g, e)
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_mono", "llvm_ad_spectral"])
+def test_other_variants_render(variant):
+    prev = mi.variant()
+    try:
+        mi.set_variant(variant)
+        mitsuba_airlight.register()
+        d = {"type": "scene", "fog": {"type": "homogeneous", "sigma_t": 0.3, "albedo": 0.8,
+                                      "phase": {"type": "hg", "g": 0.5}},
+             "sensor": camera(res=24), "integrator": {"type": "airlight"},
+             "light": {"type": "point", "position": [0.4, 0.2, 0], "intensity": 3.0}}
+        a = render(mi.load_dict(d), spp=64, passes=8, progress=False)
+        d["integrator"] = {"type": "volpath", "max_depth": 2}
+        v = render(mi.load_dict(d), spp=16 * 256, passes=16, progress=False)
+        assert_agrees(variant, a, v)
+    finally:
+        mi.set_variant(prev)
+        mitsuba_airlight.register()
+
+
+def test_reads_parameters_at_render_time():
+    scene = load("camera_in_fog", {"type": "airlight"})
+    a = np.array(mi.render(scene, spp=4))
+    params = mi.traverse(scene)
+    params["fog.albedo.value.value"] = 0.4
+    params.update()
+    b = np.array(mi.render(scene, spp=4))
+    assert np.allclose(b, 0.5 * a, rtol=1e-5)

@@ -78,6 +78,8 @@ SHORT = 1e-3
 #: a light closer than ALIGNED x (its distance to the segment) to the ray line, outside the segment,
 #: is integrated by a Gauss rule (see _short_fix)
 ALIGNED = 1e-3
+#: halves shorter than this (in v or w) take no line terms (see inscatter)
+LINE_MIN = 0.1
 #: HG lobes with |g| above this get a residual breakpoint at their peak
 G_SPLIT = 0.5
 
@@ -281,10 +283,13 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
     f_b = [dr.select(dr.isfinite(v_b), x, y) for x, y in zip(f_b_fin, f_b_inf)]
 
     # near line l(v) = r0 + r1 v through (v_a, f_a), (v_n, f_n)
+    # On a half shorter than LINE_MIN the line terms would be differences of nearly equal E1 values
+    # (relative error ~ eps |ln H| / length): there the residual rule carries all of f, exactly
+    # integrating e^{-Hv} and fitting f/(1+v^2), which is smooth on such a short piece.
     dvn = v_n - v_a
-    ok_n = dvn > 1e-7
+    ok_n = dvn > LINE_MIN
     r1 = [dr.select(ok_n, (fn - fa) / dr.select(ok_n, dvn, 1.0), 0.0) for fa, fn in zip(f_a, f_n)]
-    r0 = [fa - s * v_a for fa, s in zip(f_a, r1)]
+    r0 = [dr.select(ok_n, fa - s * v_a, 0.0) for fa, s in zip(f_a, r1)]
     # The far half's residual is integrated exactly (in v) on [v_f, v_top] and by Gauss in w
     # beyond; v_top is where e^{-H_min (v - v_f)} has fallen by e^{-X_RANGE} (or v = V_CAP).
     H_min = medium.sigma_t[0]
@@ -297,9 +302,9 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
     # far line l(w) = s0 + s1 w through (w_f, f_f), (w_T, f_T): not through w_b, where a
     # backward HG lobe peaks (a line through the peak would leave a huge, badly fitted residual)
     dwf = w_T - w_f
-    ok_f = dwf > 1e-7
+    ok_f = dwf > LINE_MIN
     s1 = [dr.select(ok_f, (ft - ff) / dr.select(ok_f, dwf, 1.0), 0.0) for ff, ft in zip(f_f, f_T)]
-    s0 = [ff - s * w_f for ff, s in zip(f_f, s1)]
+    s0 = [dr.select(ok_f, ff - s * w_f, 0.0) for ff, s in zip(f_f, s1)]
     R_b = [(fb - (a + b * w_b)) / (1.0 + w_b * w_b) for fb, a, b in zip(f_b, s0, s1)]
 
     # --- breakpoints of the residual pieces (in v, sorted; -1 = none), per half ---
@@ -309,16 +314,20 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
             ok = dr.isfinite(tb_)
             bps.append(dr.select(ok, geo.v(dr.select(ok, tb_, geo.t_h)), -1.0))
     bps_near, bps_far = list(bps), list(bps)
-    if peak_g is not None and abs(peak_g) > G_SPLIT:
+    g_py = None if peak_g is None else float(dr.detach(peak_g)[0] if dr.is_array_v(peak_g) else peak_g)
+    if g_py is not None and abs(g_py) > G_SPLIT:
         # the lobe's angular width in v (or w); a forward lobe peaks at v -> 0 (near half), a
-        # backward one at w -> 0 (far half, v -> inf)
-        width = (1.0 - abs(peak_g)) / (1.0 + abs(peak_g))
-        ladder = [k for k in (1.0, 4.0, 16.0, 64.0) if k == 1.0 or k * width < 0.5]
+        # backward one at w -> 0 (far half, v -> inf). The Python value only chooses how many
+        # breakpoints; their positions come from the array (no kernel recompile when g changes).
+        g_abs = dr.abs(F(dr.detach(peak_g))) if dr.is_array_v(peak_g) else F(abs(g_py))
+        width = (1.0 - g_abs) / (1.0 + g_abs)
+        w_py = (1.0 - abs(g_py)) / (1.0 + abs(g_py))
+        ladder = [k for k in (1.0, 4.0, 16.0, 64.0) if k == 1.0 or k * w_py < 0.5]
         for k in ladder:
-            if peak_g > 0:
-                bps_near.append(dr.full(F, k * width, dr.width(geo.h)))
+            if g_py > 0:
+                bps_near.append(k * width + 0.0 * geo.h)
             else:
-                bps_far.append(dr.full(F, 1.0 / (k * width), dr.width(geo.h)))
+                bps_far.append(1.0 / (k * width) + 0.0 * geo.h)
     bps_near, bps_far = _sort(bps_near), _sort(bps_far)
 
     out = [F(0.0) for _ in range(nc)]

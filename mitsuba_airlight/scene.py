@@ -70,10 +70,16 @@ class MediumModel:
         return self.phase.class_name() == ISOTROPIC
 
     def hg_g(self) -> Optional[float]:
-        """HG asymmetry as a Python float (for the residual split), None for other phases."""
+        """HG asymmetry as a Python float, None for other phases."""
         if self.phase.class_name() != HG:
             return None
         return float(_values(mi.traverse(self.phase)["g"])[0])
+
+    def hg_g_array(self):
+        """HG asymmetry as the plugin's own (opaque) array, None for other phases."""
+        if self.phase.class_name() != HG:
+            return None
+        return mi.Float(mi.traverse(self.phase)["g"])
 
     def params(self):
         return mi.traverse(self.medium)

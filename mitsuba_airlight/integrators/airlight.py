@@ -105,7 +105,7 @@ class AirlightIntegrator(AnalyticBase):
                 ch = dual.inscatter(o, d, t_a, t_b, p, med, angular_fn, degree=self.degree,
                                     reduced=self.reduced,
                                     breakpoints=lambda geo, lm=lm: lm.breakpoints(o, d),
-                                    peak_g=mm.hg_g())
+                                    peak_g=mm.hg_g_array())
             total += spectrum_from_channels(ch)
         return dr.select(active, total, 0.0)
 

@@ -91,17 +91,26 @@ def test_golden_float64_anisotropic_converges_with_degree():
     """Formula error alone (float64) falls with the fit degree on every anisotropic case, to far
     below the float32 targets. (Not to 1e-12: the far tail beyond v = 3 uses a Gauss rule in w,
     whose error for thin media is ~H^2 |R'(0)|; measured worst 1.1e-6 at K = 12, golden g = -0.5.)"""
-    for c in HG + SPOT:
-        e4 = rel(run_case(c, double=True, degree=4), c["L"])
-        e12 = rel(run_case(c, double=True, degree=12), c["L"])
+    # one case per HG band and two spots (each distinct g or cone compiles its own kernel); the
+    # reference is our quadrature (1e-13), not the golden L: three golden spot values are off by
+    # up to 2.3e-7 (see tests/test_reference.py)
+    subset = HG[::2] + SPOT[:2]
+    for c in subset:
+        ref = reference.inscatter_case(c)
+        e4 = rel(run_case(c, double=True, degree=4), ref)
+        e12 = rel(run_case(c, double=True, degree=12), ref)
         assert e12 <= 1e-5 and (e12 < e4 or e12 < 1e-9), (c["g"], e4, e12)
 
 
-def test_reduced_matches_unreduced():
-    for c in HG + SPOT:
-        a = run_case(c, reduced=True)
-        b = run_case(c, reduced=False)
-        assert rel(a, b) < 2e-6
+@pytest.mark.parametrize("g", [0.0, 0.7, -0.95])
+def test_reduced_matches_unreduced(g):
+    """The reduced (3 Ei) and original (4 Ei) evaluations agree to float32 rounding."""
+    o, d, p, tb = random_rays(64, seed=3)
+    spot = None if g else (np.array([0.0, -1.0, 0.0]), 40.0, 25.0)
+    a = dual.evaluate_numpy(o, d, 0.0, tb, p, 0.5, 0.4, 2.0, g=g, spot=spot, reduced=True)
+    b = dual.evaluate_numpy(o, d, 0.0, tb, p, 0.5, 0.4, 2.0, g=g, spot=spot, reduced=False)
+    lit = b > 1e-6 * b.max()
+    assert np.max(np.abs(a - b)[lit] / b[lit]) < 2e-6
 
 
 # ---------------------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ reduction through monomials and a division by :math:`1+v^2`, whose coefficients 
 Regions for :math:`\tilde\imath_k(x)`, :math:`k = 0..K` (float32, checked against mpmath in the tests):
 
 * ``ratio`` (:math:`x \le x_f(K) = \max(10, (K+2)^2/4)`): backward continued fraction for the ratios
-  :math:`i_k/i_{k-1}` started at :math:`k = K + 24` (Miller's algorithm without overflow), normalized by
+  :math:`i_k/i_{k-1}` started at :math:`k = K + 12..24` (Miller's algorithm without overflow), normalized by
   :math:`\tilde\imath_0 = -\mathrm{expm1}(-2x)/(2x)`. Max rel. error 4e-7 for K ≤ 16.
 * ``forward`` (:math:`x > x_f(K)`): upward recurrence :math:`i_{k+1} = i_{k-1} - (2k+1)/x\, i_k`, stable
   there because the second solution is exponentially small. Max rel. error 1e-6 for K ≤ 16.
@@ -37,8 +37,10 @@ import math
 import drjit as dr
 import numpy as np
 
-#: extra depth of the backward continued fraction for the Bessel ratios
-MILLER_EXTRA = 24
+def miller_extra(K: int) -> int:
+    """Depth beyond K of the backward continued fraction for the Bessel ratios: measured (against
+    mpmath, x up to the switch) to keep the relative error below 1e-6 for that K."""
+    return 12 if K <= 8 else (16 if K <= 12 else 24)
 
 
 @functools.lru_cache(maxsize=None)
@@ -85,7 +87,7 @@ def scaled_sph_bessel_i(x, K: int):
     inv_x = 1.0 / xs
     rho = F(0.0)
     ratios = [None] * (K + 1)
-    for k in range(K + MILLER_EXTRA, 0, -1):
+    for k in range(K + miller_extra(K), 0, -1):
         rho = 1.0 / ((2 * k + 1) * inv_x + rho)
         if k <= K:
             ratios[k] = rho
@@ -168,3 +170,26 @@ def cone_crossings(o, d, p, axis, cos_angle: float):
         ok = (disc >= 0) & dr.isfinite(t) & (side > 0)
         out.append(dr.select(ok, t, nan))
     return out
+
+
+def cone_interval(o, d, p, axis, cos_angle: float, t_a, t_b):
+    """The part [t_in, t_out] of [t_a, t_b] inside the convex cone {x : angle(x - p, axis) <= acos(cos_angle)}
+    (half-angle < 90 deg, so the intersection with a line is one interval). Empty: t_in = t_out = t_a.
+    """
+    F = type(t_a)
+    cands = [dr.select(dr.isfinite(c), dr.clip(c, t_a, t_b), t_a) for c in cone_crossings(o, d, p, axis, cos_angle)]
+    lo, hi = dr.minimum(cands[0], cands[1]), dr.maximum(cands[0], cands[1])
+    edges = [t_a, lo, hi, t_b]
+
+    def inside(t):
+        x = o + t * d - p
+        return dr.dot(x, axis) >= cos_angle * dr.norm(x)
+
+    t_in, t_out = F(dr.inf), F(-dr.inf)
+    for a, b in zip(edges[:-1], edges[1:]):
+        mid = dr.select(dr.isfinite(b), 0.5 * (a + b), a + dr.abs(a) + 1.0)
+        ok = (b > a) & inside(mid)
+        t_in = dr.select(ok, dr.minimum(t_in, a), t_in)
+        t_out = dr.select(ok, dr.maximum(t_out, b), t_out)
+    empty = ~(t_out > t_in)
+    return dr.select(empty, t_a, t_in), dr.select(empty, t_a, t_out)

@@ -541,13 +541,12 @@ def evaluate_numpy(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g: float = 0.
                 val = val * angular.spot_falloff(dr.dot(wl, AX), cut, bm)
             return [val]
 
-        bp = None
+        bp, ta, tb = None, arr(t_a), arr(t_b)
         if spot is not None:
-            def bp(geo):
-                out = angular.cone_crossings(O, D, P, AX, math.cos(cut))
-                if bm < cut:
-                    out += angular.cone_crossings(O, D, P, AX, math.cos(bm))
-                return out
-        L = inscatter(O, D, arr(t_a), arr(t_b), P, med, fn, degree=degree, reduced=reduced,
+            # the lit part of the segment (the cutoff cone), then the beam edges as breakpoints
+            ta, tb = angular.cone_interval(O, D, P, AX, math.cos(cut), ta, tb)
+            if bm < cut:
+                bp = lambda geo: angular.cone_crossings(O, D, P, AX, math.cos(bm))  # noqa: E731
+        L = inscatter(O, D, ta, tb, P, med, fn, degree=degree, reduced=reduced,
                       breakpoints=bp, peak_g=g if g != 0.0 else None)[0]
     return np.asarray(L.numpy(), dtype=float)

@@ -180,16 +180,22 @@ class LightModel:
         ds, spec = self.emitter.sample_direction(it, mi.Point2f(0.5), active)
         return spec * dr.square(ds.dist)
 
+    def lit_interval(self, o, d, t_a, t_b):
+        """The part of [t_a, t_b] the light reaches: a spot's cutoff cone (one interval, the cone
+        being convex); the whole segment for a point light."""
+        if not self.is_spot:
+            return t_a, t_b
+        cutoff, _ = self.spot_angles()
+        return angular.cone_interval(o, d, self.position(), self.spot_axis(), math.cos(cutoff), t_a, t_b)
+
     def breakpoints(self, o, d):
-        """Ray parameters where f has kinks: the spot's cone edges (cutoff and beam)."""
+        """Ray parameters where f has kinks inside the lit interval: the spot's beam-cone edges."""
         if not self.is_spot:
             return []
         cutoff, beam = self.spot_angles()
-        p, axis = self.position(), self.spot_axis()
-        out = angular.cone_crossings(o, d, p, axis, math.cos(cutoff))
-        if beam < cutoff - 1e-7:
-            out += angular.cone_crossings(o, d, p, axis, math.cos(beam))
-        return out
+        if beam >= cutoff - 1e-7:
+            return []
+        return angular.cone_crossings(o, d, self.position(), self.spot_axis(), math.cos(beam))
 
 
 def phase_value(phase, d, x, to_light, wavelengths, active=True):

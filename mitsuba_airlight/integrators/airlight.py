@@ -102,7 +102,8 @@ class AirlightIntegrator(AnalyticBase):
                     I = lm.intensity_toward(x, wavelengths, active)
                     return spectrum_channels(I * ph)
 
-                ch = dual.inscatter(o, d, t_a, t_b, p, med, angular_fn, degree=self.degree,
+                t_in, t_out = lm.lit_interval(o, d, t_a, t_b)
+                ch = dual.inscatter(o, d, t_in, t_out, p, med, angular_fn, degree=self.degree,
                                     reduced=self.reduced,
                                     breakpoints=lambda geo, lm=lm: lm.breakpoints(o, d),
                                     peak_g=mm.hg_g_array())

@@ -38,6 +38,12 @@ class AnalyticBase(mi.SamplingIntegrator):
             self._model_scene = scene
         return self._model
 
+    def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        # Build and validate the scene model before tracing: doing it inside the first sample()
+        # call changed that trace (host reads mid-trace), so render 2 compiled a second kernel.
+        self.model(scene)
+        return super().render(scene, sensor, seed, spp, develop, evaluate)
+
     def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active, sampler):  # pragma: no cover
         raise NotImplementedError
 

@@ -44,8 +44,8 @@ the half's ends (integrated exactly as above) and a smooth residual :math:`(f-\e
 nodes, :math:`K+1` evaluations of :math:`f` per piece). The residual pieces may be split anywhere
 (cone edges of spot lights, the peak of a strongly forward or backward HG lobe) **without any extra
 Ei evaluation**: only the half ends carry Ei terms. On the far half the residual is integrated in
-:math:`v` up to :math:`v_{top}` (where :math:`e^{-H(v - v_f)}` has fallen by :math:`e^{-30}`, or
-:math:`v = 3`) and beyond that, in the bounded :math:`w`, with Gauss–Legendre including the factor
+:math:`v` up to :math:`v_{top}` (where :math:`e^{-H(v - v_f)}` has fallen by :math:`e^{-12}`, or
+:math:`v = 3 v_f`) and beyond that, in the bounded :math:`w`, with Gauss–Legendre including the factor
 :math:`T(t)`; there :math:`\ell` interpolates :math:`f` at :math:`w_b` so the residual vanishes where
 :math:`e^{H/w}` steps to 0.
 
@@ -69,9 +69,10 @@ from .special import e1_scaled
 
 #: relative floor on the light–ray distance h (as a fraction of |p - o| + 1e-3): L ~ 1/h
 H_EPS = 1e-9
-#: optical range of the far-half Bessel piece: e^{-30} of the integrand is dropped beyond it
-X_RANGE = 30.0
-#: largest v of the far-half Bessel piece (beyond: Gauss in w)
+#: optical range of the far-half Bessel piece: beyond it (e^{-X_RANGE} of the integrand) the
+#: Gauss rule in w takes over
+X_RANGE = 12.0
+#: the far-half Bessel piece ends at most at V_CAP * v_f (beyond: Gauss in w)
 V_CAP = 3.0
 #: segments shorter than SHORT * (|t_h| + h + segment scale) use a Gauss rule instead of differences
 SHORT = 1e-3
@@ -80,6 +81,10 @@ SHORT = 1e-3
 ALIGNED = 1e-3
 #: halves shorter than this (in v or w) take no line terms (see inscatter)
 LINE_MIN = 0.1
+#: default degree K of the residual fits: meets the accuracy targets (README, scripts/degree_table.py)
+DEFAULT_DEGREE = 6
+#: Gauss points of the short/aligned fallback rule
+FALLBACK_NODES = 6
 #: HG lobes with |g| above this get a residual breakpoint at their peak
 G_SPLIT = 0.5
 
@@ -239,7 +244,7 @@ def inscatter_isotropic(o, d, t_a, t_b, p, medium: Medium, intensity: Sequence):
                       lambda wl, mu: [I / (4 * math.pi) for I in intensity])
 
 
-def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: int = 8,
+def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: int = None,
               reduced: bool = True, breakpoints: Optional[Callable] = None,
               peak_g: Optional[float] = None):
     """Single scattering for an arbitrary angular function ``f = phase * intensity``.
@@ -256,7 +261,7 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
     geo = Geometry.of(o, d, p)
     F = type(geo.h)
     _, C, _ = _types(F)
-    K = int(degree)
+    K = DEFAULT_DEGREE if degree is None else int(degree)
     nc = medium.channels()
     fin_b = dr.isfinite(t_b)
 
@@ -296,7 +301,7 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
     for st_ in medium.sigma_t[1:]:
         H_min = dr.minimum(H_min, st_)
     H_min = dr.maximum(H_min * geo.h, 1e-30)
-    v_top = dr.minimum(dr.minimum(v_b, v_f + X_RANGE / H_min), dr.maximum(v_f, V_CAP))
+    v_top = dr.minimum(dr.minimum(v_b, v_f + X_RANGE / H_min), V_CAP * v_f)
     w_T = -1.0 / v_top
     f_T = angular_fn(*geo.point_v(v_top)[2:])
     # far line l(w) = s0 + s1 w through (w_f, f_f), (w_T, f_T): not through w_b, where a
@@ -322,7 +327,7 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
         g_abs = dr.abs(F(dr.detach(peak_g))) if dr.is_array_v(peak_g) else F(abs(g_py))
         width = (1.0 - g_abs) / (1.0 + g_abs)
         w_py = (1.0 - abs(g_py)) / (1.0 + abs(g_py))
-        ladder = [k for k in (1.0, 4.0, 16.0, 64.0) if k == 1.0 or k * w_py < 0.5]
+        ladder = [k for k in (1.0, 4.0, 16.0, 64.0) if k == 1.0 or k * w_py < 1.0]
         for k in ladder:
             if g_py > 0:
                 bps_near.append(k * width + 0.0 * geo.h)
@@ -454,8 +459,8 @@ def _short_fix(out, geo, t_a, t_b, medium, angular_fn):
     * ``short``: a segment shorter than :data:`SHORT` times its distance scale; Gauss–Legendre in t.
     * ``aligned``: the light lies near the ray *line* (h < :data:`ALIGNED` × its distance to the
       segment) but outside the segment: every endpoint term is ~π/2 and their difference is lost
-      to rounding. The integrand is smooth in s = 1/|t - t_h| (dt/r² ≈ ds), so 8 Gauss points in s
-      are exact to float rounding (this also covers t_b = ∞: s runs to 0).
+      to rounding. The integrand is smooth in s = 1/|t - t_h| (dt/r² ≈ ds), so a few Gauss points
+      in s are exact to float rounding (this also covers t_b = ∞: s runs to 0).
     """
     F = type(geo.h)
     length = t_b - t_a
@@ -471,29 +476,25 @@ def _short_fix(out, geo, t_a, t_b, medium, angular_fn):
                      dr.select(dr.isfinite(t_b), 1.0 / dr.maximum(t_b - geo.t_h, 1e-30), 0.0))
     s_hi = dr.select(near_side, 1.0 / dr.maximum(geo.t_h - t_b, 1e-30),
                      1.0 / dr.maximum(t_a - geo.t_h, 1e-30))
-    acc = [F(0.0) for _ in out]
-
-    def add(t, weight, mask):
-        x = geo.o + t * geo.d
-        to_l = geo.p - x
-        r = dr.norm(to_l)
-        wl = -to_l / r
-        mu = dr.dot(to_l, geo.d) / r
-        fv = angular_fn(wl, mu)
-        for c, ss in enumerate(medium.sigma_s):
-            st = medium.sigma_t[0 if medium.grey else c]
-            acc[c] += dr.select(mask, weight * ss * fv[c] * dr.exp(-st * (t + r)) / (r * r), 0.0)
-
-    tau, wts = angular.gauss_legendre(4)
+    # one Gauss rule, its nodes placed per lane: in t (short) or in s (aligned)
+    tau, wts = angular.gauss_legendre(FALLBACK_NODES)
     L = dr.select(short, length, 0.0)
-    for tj, wj in zip(tau, wts):
-        add(t_a + 0.5 * L * (1.0 + float(tj)), float(wj) * 0.5 * L, short)
-    tau, wts = angular.gauss_legendre(8)
     hs = 0.5 * (s_hi - s_lo)
+    acc = [F(0.0) for _ in out]
     for tj, wj in zip(tau, wts):
         sv = dr.maximum(s_lo + hs * (1.0 + float(tj)), 1e-30)
-        t = dr.select(near_side, geo.t_h - 1.0 / sv, geo.t_h + 1.0 / sv)
-        add(t, float(wj) * hs / (sv * sv), aligned)
+        t_s = dr.select(near_side, geo.t_h - 1.0 / sv, geo.t_h + 1.0 / sv)
+        # lanes that keep the closed form get harmless nodes (t_a, weight 0): no inf/NaN even in
+        # the discarded branch, which reverse-mode AD would otherwise turn into NaN gradients
+        t = dr.select(short, t_a + 0.5 * L * (1.0 + float(tj)), dr.select(aligned, t_s, t_a))
+        weight = float(wj) * dr.select(short, 0.5 * L, dr.select(aligned, hs / (sv * sv), 0.0))
+        x = geo.o + t * geo.d
+        to_l = geo.p - x
+        r = dr.maximum(dr.norm(to_l), 1e-30)
+        fv = angular_fn(-to_l / r, dr.dot(to_l, geo.d) / r)
+        for c, ss in enumerate(medium.sigma_s):
+            st = medium.sigma_t[0 if medium.grey else c]
+            acc[c] += weight * ss * fv[c] * dr.exp(-st * (t + r)) / (r * r)
     return [dr.select(short | aligned, a, o) for a, o in zip(acc, out)]
 
 
@@ -502,7 +503,7 @@ def _short_fix(out, geo, t_a, t_b, medium, angular_fn):
 # --------------------------------------------------------------------------------------------
 
 def evaluate_numpy(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g: float = 0.0, spot=None,
-                   degree: int = 8, reduced: bool = True, double: bool = False,
+                   degree: int = None, reduced: bool = True, double: bool = False,
                    isotropic_path: bool = True):
     """Evaluate the core on N rays given as numpy arrays, with closed-form angular functions.
 

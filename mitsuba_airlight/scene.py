@@ -172,6 +172,22 @@ class LightModel:
                 raise SceneError(f"airlight: spot light {self.name} is textured ({extra[0]}); only "
                                  f"untextured spot lights are supported analytically")
 
+    def intensity_fn(self, wavelengths, active=True):
+        """``wl -> I(wl)``: the radiant intensity toward the unit direction ``wl`` (light -> x).
+
+        The spectrum comes from Mitsuba's own ``sample_direction`` once per ray (on the axis); the
+        angular factor is the spot's falloff in closed form (1 inside ``beam_width``, linear in angle
+        to 0 at ``cutoff_angle``: Mitsuba's, verified in tests/test_reference.py), so the fit nodes do
+        not each pay a full emitter query."""
+        p = self.position()
+        if not self.is_spot:
+            I = self.intensity_toward(p + mi.Vector3f(1, 0, 0), wavelengths, active)
+            return lambda wl: I
+        axis = self.spot_axis()
+        I0 = self.intensity_toward(p + axis, wavelengths, active)
+        cutoff, beam = self.spot_angles()
+        return lambda wl: I0 * angular.spot_falloff(dr.dot(wl, axis), cutoff, beam)
+
     def intensity_toward(self, x, wavelengths, active=True):
         """Radiant intensity (W/sr) of the light toward point x (falloff included)."""
         it = dr.zeros(mi.Interaction3f)
@@ -196,6 +212,19 @@ class LightModel:
         if beam >= cutoff - 1e-7:
             return []
         return angular.cone_crossings(o, d, self.position(), self.spot_axis(), math.cos(beam))
+
+
+def phase_fn(phase, d, wavelengths, active=True):
+    """``(to_light, mu) -> value`` of a phase function for light arriving from ``to_light`` and
+    leaving toward ``-d`` (``mu = dot(to_light, d)``). HG and isotropic in closed form with the
+    plugin's own (differentiable) parameter; any other phase function through its ``eval_pdf``."""
+    name = phase.class_name()
+    if name == ISOTROPIC:
+        return lambda to_light, mu: mi.Float(angular.INV_FOURPI)
+    if name == HG:
+        g = mi.Float(mi.traverse(phase)["g"])
+        return lambda to_light, mu: angular.hg(mu, g)
+    return lambda to_light, mu: phase_value(phase, d, d + to_light, to_light, wavelengths, active)
 
 
 def phase_value(phase, d, x, to_light, wavelengths, active=True):

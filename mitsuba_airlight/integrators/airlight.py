@@ -4,7 +4,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .. import dual
-from ..scene import (SceneModel, SceneError, medium_coefficients, phase_value, spectrum_channels,
+from ..scene import (SceneModel, SceneError, medium_coefficients, phase_fn, spectrum_channels,
                      spectrum_from_channels)
 from .common import AnalyticBase
 
@@ -23,7 +23,7 @@ class AirlightIntegrator(AnalyticBase):
        - Degree :math:`K` of the angular residual fit (:math:`K+1` evaluations of phase function ×
          light intensity per piece). Any degree costs the same number of exponential-integral
          evaluations. Unused for isotropic media lit by point lights, which are exact.
-         (Default: 8)
+         (Default: 6)
 
      * - reduced
        - |bool|
@@ -63,7 +63,7 @@ class AirlightIntegrator(AnalyticBase):
         .. code-tab:: xml
 
             <integrator type="airlight">
-                <integer name="degree" value="8"/>
+                <integer name="degree" value="6"/>
             </integrator>
 
         .. code-tab:: python
@@ -76,7 +76,7 @@ class AirlightIntegrator(AnalyticBase):
 
     def __init__(self, props):
         super().__init__(props)
-        self.degree = int(props.get("degree", 8))
+        self.degree = int(props.get("degree", dual.DEFAULT_DEGREE))
         self.reduced = bool(props.get("reduced", True))
         if self.degree < 0 or self.degree > 32:
             raise SceneError(f"airlight: parameter 'degree' must lie in [0, 32], got {self.degree}")
@@ -94,13 +94,11 @@ class AirlightIntegrator(AnalyticBase):
                 I = lm.intensity_toward(p + mi.Vector3f(1, 0, 0), wavelengths, active)
                 ch = dual.inscatter_isotropic(o, d, t_a, t_b, p, med, spectrum_channels(I))
             else:
-                phase = mm.phase
+                rho = phase_fn(mm.phase, d, wavelengths, active)
+                intensity = lm.intensity_fn(wavelengths, active)
 
-                def angular_fn(wl, mu, lm=lm, phase=phase, p=p):
-                    x = p + wl  # a point at unit distance from the light, in direction wl
-                    ph = phase_value(phase, d, x, -wl, wavelengths, active)
-                    I = lm.intensity_toward(x, wavelengths, active)
-                    return spectrum_channels(I * ph)
+                def angular_fn(wl, mu, rho=rho, intensity=intensity):
+                    return spectrum_channels(intensity(wl) * rho(-wl, mu))
 
                 t_in, t_out = lm.lit_interval(o, d, t_a, t_b)
                 ch = dual.inscatter(o, d, t_in, t_out, p, med, angular_fn, degree=self.degree,

@@ -13,6 +13,9 @@ __version__ = "0.1.0"
 #: plugin name -> (module inside mitsuba_airlight.integrators, class name)
 PLUGINS = {
     "airlight": ("airlight", "AirlightIntegrator"),
+    "equiangular": ("equiangular", "EquiangularIntegrator"),
+    "raymarch": ("raymarch", "RaymarchIntegrator"),
+    "floor": ("floor", "FloorIntegrator"),
 }
 
 _registered: set = set()

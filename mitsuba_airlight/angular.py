@@ -135,14 +135,15 @@ def hg(mu, g: float):
     return INV_FOURPI * (1.0 - g * g) / (denom * dr.sqrt(denom))
 
 
-def spot_falloff(cos_theta, cutoff: float, beam: float):
-    """Mitsuba's spot falloff: 1 inside ``beam`` (radians), linear in angle to 0 at ``cutoff``."""
+def spot_falloff(cos_theta, cutoff, beam):
+    """Mitsuba's spot falloff: 1 inside ``beam`` (radians), linear in angle to 0 at ``cutoff``.
+    The angles may be floats or (opaque) arrays."""
     theta = dr.acos(dr.clip(cos_theta, -1.0, 1.0))
-    lin = (cutoff - theta) / max(cutoff - beam, 1e-12)
+    lin = (cutoff - theta) / dr.maximum(cutoff - beam, 1e-12)
     return dr.select(theta <= beam, 1.0, dr.select(theta < cutoff, lin, 0.0))
 
 
-def cone_crossings(o, d, p, axis, cos_angle: float):
+def cone_crossings(o, d, p, axis, cos_angle):
     """Ray parameters t where the ray o + t d crosses the cone {x : angle(x - p, axis) = acos(cos_angle)}.
 
     Roots of a quadratic in t; a root on the mirrored nappe is rejected. Returns two Float arrays,
@@ -166,13 +167,14 @@ def cone_crossings(o, d, p, axis, cos_angle: float):
     nan = F(dr.nan)
     out = []
     for t in (dr.select(lin, t_lin, t1), dr.select(lin, nan, t2)):
-        side = (qa + t * da) * (1.0 if cos_angle >= 0 else -1.0)
+        # the nappe the cone opens on (cos_angle may be an array: the sign is taken per lane)
+        side = (qa + t * da) * dr.select(cos_angle >= 0, 1.0, -1.0)
         ok = (disc >= 0) & dr.isfinite(t) & (side > 0)
         out.append(dr.select(ok, t, nan))
     return out
 
 
-def cone_interval(o, d, p, axis, cos_angle: float, t_a, t_b):
+def cone_interval(o, d, p, axis, cos_angle, t_a, t_b):
     """The part [t_in, t_out] of [t_a, t_b] inside the convex cone {x : angle(x - p, axis) <= acos(cos_angle)}
     (half-angle < 90 deg, so the intersection with a line is one interval). Empty: t_in = t_out = t_a.
     """

@@ -100,18 +100,29 @@ class MediumModel:
                 f"airlight: medium {self.name} is not homogeneous; the analytic model supports only "
                 f"'homogeneous' media (heterogeneous media need volpath)")
         p = self.params()
-        st = _values(p["sigma_t.value.value"]) if "sigma_t.value.value" in p else None
-        al = _values(p["albedo.value.value"]) if "albedo.value.value" in p else None
-        sc = float(_values(p["scale"])[0]) if "scale" in p else 1.0
-        if st is None or al is None:
+        if "sigma_t.value.value" not in p or "albedo.value.value" not in p:
             raise SceneError(f"airlight: medium {self.name}: 'sigma_t' and 'albedo' must be constant "
                              f"(uniform/rgb/spectrum values, not volume grids)")
-        if np.any(~np.isfinite(st)) or np.any(st < 0):
-            raise SceneError(f"airlight: medium {self.name}: sigma_t must be finite and >= 0, got {st.tolist()}")
+        sc = float(_values(p["scale"])[0]) if "scale" in p else 1.0
+        # the values the medium actually uses (in spectral variants the raw parameters of an rgb
+        # spectrum are upsampling coefficients, not coefficients of the medium): sample them
+        mei = dr.zeros(mi.MediumInteraction3f, 16)
+        if not (mi.is_rgb or mi.is_monochromatic):
+            mei.wavelengths = mi.Spectrum(*(mi.Float(np.linspace(360.0 + 7 * k, 830.0 - 7 * k, 16))
+                                            for k in range(dr.size_v(mi.Spectrum))))
+        s_s, _, s_t = self.medium.get_scattering_coefficients(mei)
+        s_s, s_t = _values(dr.detach(s_s)), _values(dr.detach(s_t))
+        st = s_t / sc if sc > 0 else s_t
+        with np.errstate(divide="ignore", invalid="ignore"):
+            al = np.where(s_t > 0, s_s / np.where(s_t > 0, s_t, 1.0), 0.0)
         if not np.isfinite(sc) or sc < 0:
-            raise SceneError(f"airlight: medium {self.name}: scale must be finite and >= 0, got {sc}")
+            raise SceneError(f"airlight: medium {self.name}: scale must be finite and >= 0, got {sc:g}")
+        if np.any(~np.isfinite(st)) or np.any(st < 0):
+            raise SceneError(f"airlight: medium {self.name}: sigma_t must be finite and >= 0, "
+                             f"got values in [{np.nanmin(st):g}, {np.nanmax(st):g}]")
         if np.any(~np.isfinite(al)) or np.any(al < 0) or np.any(al > 1):
-            raise SceneError(f"airlight: medium {self.name}: albedo must lie in [0, 1], got {al.tolist()}")
+            raise SceneError(f"airlight: medium {self.name}: albedo must lie in [0, 1], "
+                             f"got values in [{np.nanmin(al):g}, {np.nanmax(al):g}]")
         g = self.hg_g()
         if g is not None and not (-1.0 < g < 1.0):
             raise SceneError(f"airlight: medium {self.name}: HG phase 'g' must satisfy |g| < 1, got {g}")
@@ -185,7 +196,7 @@ class LightModel:
             return lambda wl: I
         axis = self.spot_axis()
         I0 = self.intensity_toward(p + axis, wavelengths, active)
-        cutoff, beam = self.spot_angles()
+        cutoff, beam = self.spot_angles_opaque()
         return lambda wl: I0 * angular.spot_falloff(dr.dot(wl, axis), cutoff, beam)
 
     def intensity_toward(self, x, wavelengths, active=True):
@@ -196,22 +207,33 @@ class LightModel:
         ds, spec = self.emitter.sample_direction(it, mi.Point2f(0.5), active)
         return spec * dr.square(ds.dist)
 
+    def spot_angles_opaque(self):
+        """(cutoff, beam) in radians as opaque arrays: every spot light then traces the same
+        kernel (one compilation for all lights of a kind, see AirlightIntegrator)."""
+        cutoff, beam = self.spot_angles()
+        return dr.opaque(mi.Float, cutoff), dr.opaque(mi.Float, beam)
+
+    @property
+    def has_beam_edge(self) -> bool:
+        if not self.is_spot:
+            return False
+        cutoff, beam = self.spot_angles()
+        return beam < cutoff - 1e-7
+
     def lit_interval(self, o, d, t_a, t_b):
         """The part of [t_a, t_b] the light reaches: a spot's cutoff cone (one interval, the cone
         being convex); the whole segment for a point light."""
         if not self.is_spot:
             return t_a, t_b
-        cutoff, _ = self.spot_angles()
-        return angular.cone_interval(o, d, self.position(), self.spot_axis(), math.cos(cutoff), t_a, t_b)
+        cutoff, _ = self.spot_angles_opaque()
+        return angular.cone_interval(o, d, self.position(), self.spot_axis(), dr.cos(cutoff), t_a, t_b)
 
     def breakpoints(self, o, d):
         """Ray parameters where f has kinks inside the lit interval: the spot's beam-cone edges."""
-        if not self.is_spot:
+        if not self.has_beam_edge:
             return []
-        cutoff, beam = self.spot_angles()
-        if beam >= cutoff - 1e-7:
-            return []
-        return angular.cone_crossings(o, d, self.position(), self.spot_axis(), math.cos(beam))
+        _, beam = self.spot_angles_opaque()
+        return angular.cone_crossings(o, d, self.position(), self.spot_axis(), dr.cos(beam))
 
 
 def phase_fn(phase, d, wavelengths, active=True):

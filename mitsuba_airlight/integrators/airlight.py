@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import math
+
 import drjit as dr
 import mitsuba as mi
 
@@ -29,6 +31,13 @@ class AirlightIntegrator(AnalyticBase):
        - |bool|
        - Use the reduced dual formulation: 3 complex :math:`E_1` per segment and extinction
          channel instead of the original 4. Both agree to float32 rounding. (Default: |true|)
+
+     * - light_cutoff
+       - |float|
+       - Light culling for scenes with many lamps: a light is skipped on every ray where the bound
+         :math:`\sigma_s I \rho_{max} \pi / h\; e^{-\sigma_t |p - o|}` of its contribution (over the
+         whole ray line) is below this radiance. 0 disables culling; rays outside a spot's cone are
+         always skipped (exactly). (Default: 0)
 
      * - hide_emitters
        - |bool|
@@ -78,6 +87,9 @@ class AirlightIntegrator(AnalyticBase):
         super().__init__(props)
         self.degree = int(props.get("degree", dual.DEFAULT_DEGREE))
         self.reduced = bool(props.get("reduced", True))
+        self.light_cutoff = float(props.get("light_cutoff", 0.0))
+        if not self.light_cutoff >= 0:
+            raise SceneError(f"airlight: parameter 'light_cutoff' must be >= 0, got {self.light_cutoff}")
         if self.degree < 0 or self.degree > 32:
             raise SceneError(f"airlight: parameter 'degree' must lie in [0, 32], got {self.degree}")
 
@@ -87,24 +99,68 @@ class AirlightIntegrator(AnalyticBase):
         grey = mm.grey()
         st = spectrum_channels(sigma_t)
         med = dual.Medium([st[0]] if grey else st, spectrum_channels(sigma_s))
-        total = mi.Spectrum(0.0)
+        if len(mm.lights) == 1 and not mm.lights[0].is_spot and self.light_cutoff <= 0:
+            lm = mm.lights[0]
+            return dr.select(active, self.light_radiance(mm, lm, o, d, t_a, t_b, wavelengths,
+                                                         active, med), 0.0)
+        # Several lights or spots: one kernel per light, on the compacted set of rays the light
+        # reaches (its cone interval is not empty, and its bound is above light_cutoff). The
+        # light's parameters are opaque, so lights of one kind share one compiled kernel (a street
+        # of 16 lamps compiles once), and gather/scatter keep AD recording every light.
+        dr.eval(o, d, t_a, t_b, wavelengths, active, med.sigma_t, med.sigma_s)
+        n = dr.width(o)
+        total = dr.zeros(mi.Spectrum, n)
         for lm in mm.lights:
-            p = lm.position()
-            if mm.isotropic and not lm.is_spot:
-                I = lm.intensity_toward(p + mi.Vector3f(1, 0, 0), wavelengths, active)
-                ch = dual.inscatter_isotropic(o, d, t_a, t_b, p, med, spectrum_channels(I))
-            else:
-                rho = phase_fn(mm.phase, d, wavelengths, active)
-                intensity = lm.intensity_fn(wavelengths, active)
-
-                def angular_fn(wl, mu, rho=rho, intensity=intensity):
-                    return spectrum_channels(intensity(wl) * rho(-wl, mu))
-
-                t_in, t_out = lm.lit_interval(o, d, t_a, t_b)
-                ch = dual.inscatter(o, d, t_in, t_out, p, med, angular_fn, degree=self.degree,
-                                    reduced=self.reduced,
-                                    breakpoints=lambda geo, lm=lm: lm.breakpoints(o, d),
-                                    peak_g=mm.hg_g_array())
-            total += spectrum_from_channels(ch)
+            t_in, t_out = lm.lit_interval(o, d, t_a, t_b)
+            mask = active & (t_out > t_in)
+            if self.light_cutoff > 0:
+                mask &= self.light_bound(mm, lm, o, d, med, wavelengths) >= self.light_cutoff
+            idx = dr.compress(mask)
+            if dr.width(idx) == 0:
+                continue
+            gather = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
+            wl = gather(wavelengths) if dr.size_v(wavelengths) != 0 else wavelengths
+            sub = dual.Medium([gather(x) for x in med.sigma_t], [gather(x) for x in med.sigma_s])
+            L = self.light_radiance(mm, lm, gather(o), gather(d), gather(t_in), gather(t_out), wl,
+                                    mi.Bool(True), sub)
+            dr.scatter_reduce(dr.ReduceOp.Add, total, mi.Spectrum(L), idx)
+            dr.eval(total)
         return dr.select(active, total, 0.0)
 
+    def light_bound(self, mm, lm, o, d, med, wavelengths):
+        """Upper bound of one light's single scattering along the whole ray line:
+        σ_s I ρ_max π/h e^{-σ_t |p - o|} (t + r >= |p - o|, and ∫ dt/r² = π/h)."""
+        p = lm.position()
+        geo = dual.Geometry.of(o, d, p)
+        g = mm.hg_g()
+        rho_max = dual.angular.INV_FOURPI * ((1 + abs(g)) / (1 - abs(g)) ** 2 if g else 1.0)
+        I = lm.intensity_toward(p + (lm.spot_axis() if lm.is_spot else mi.Vector3f(1, 0, 0)),
+                                wavelengths)
+        I_max = dr.max(I) if dr.size_v(I) > 1 else I
+        ss_max = med.sigma_s[0]
+        for x in med.sigma_s[1:]:
+            ss_max = dr.maximum(ss_max, x)
+        st_min = med.sigma_t[0]
+        for x in med.sigma_t[1:]:
+            st_min = dr.minimum(st_min, x)
+        return ss_max * I_max * rho_max * math.pi / geo.h * dr.exp(-st_min * dr.norm(p - o))
+
+    def light_radiance(self, mm, lm, o, d, t_a, t_b, wavelengths, active, med):
+        """Single scattering from one light along [t_a, t_b] (Spectrum); for a spot light the
+        segment must already be clipped to its cone (``LightModel.lit_interval``)."""
+        p = lm.position()
+        if mm.isotropic and not lm.is_spot:
+            I = lm.intensity_toward(p + mi.Vector3f(1, 0, 0), wavelengths, active)
+            ch = dual.inscatter_isotropic(o, d, t_a, t_b, p, med, spectrum_channels(I))
+        else:
+            rho = phase_fn(mm.phase, d, wavelengths, active)
+            intensity = lm.intensity_fn(wavelengths, active)
+
+            def angular_fn(wl, mu):
+                return spectrum_channels(intensity(wl) * rho(-wl, mu))
+
+            ch = dual.inscatter(o, d, t_a, t_b, p, med, angular_fn, degree=self.degree,
+                                reduced=self.reduced,
+                                breakpoints=lambda geo: lm.breakpoints(o, d),
+                                peak_g=mm.hg_g_array())
+        return spectrum_from_channels(ch)

@@ -72,7 +72,7 @@ class AnalyticBase(mi.SamplingIntegrator):
                 in_m = active & (medium == mi.MediumPtr(mm.medium))
                 Ls = self.segment_radiance(mm, ray.o, ray.d, mi.Float(0.0), t_end,
                                            ray.wavelengths, in_m, sampler)
-                L[in_m] += T_cam * Ls
+                L[in_m] += T_cam * mi.Spectrum(Ls)
             has_m = active & (medium != None)
             _, st = medium_coefficients(medium, ray.o, ray.wavelengths, has_m)
             T_cam[has_m] *= dr.select(dr.isfinite(t_end), dr.exp(-st * dr.select(dr.isfinite(t_end), t_end, 0.0)), 0.0)

@@ -8,7 +8,7 @@ setup:
 	@bash scripts/setup.sh
 
 render: setup
-	$(PY) -m mitsuba_airlight compare $(SCENE) -o $(OUT)/lighthouse --force
+	$(PY) -m mitsuba_airlight compare $(SCENE) --spp 4 --seconds 20 -o $(OUT)/lighthouse --force
 
 test: setup
 	$(PY) -m pytest -q tests

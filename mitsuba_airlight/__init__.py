@@ -32,6 +32,7 @@ def register(variant: str | None = None) -> str:
     from ._env import check_variant
 
     if variant is not None and variant != mi.variant():
+        check_variant(variant)  # refuse before switching the global variant
         mi.set_variant(variant)
     variant = mi.variant()
     check_variant(variant)

@@ -76,9 +76,9 @@ X_RANGE = 12.0
 V_CAP = 3.0
 #: segments shorter than SHORT * (|t_h| + h + segment scale) use a Gauss rule instead of differences
 SHORT = 1e-3
-#: a light closer than ALIGNED x (its distance to the segment) to the ray line, outside the segment,
-#: is integrated by a Gauss rule (see _short_fix)
-ALIGNED = 1e-3
+#: a segment on one side of the light that subtends less than this (in atan v) is integrated by a
+#: Gauss rule (see _short_fix)
+ALIGNED = 1e-2
 #: halves shorter than this (in v or w) take no line terms (see inscatter)
 LINE_MIN = 0.1
 #: default degree K of the residual fits: meets the accuracy targets (README, scripts/degree_table.py)
@@ -110,6 +110,8 @@ class Geometry:
     t_h: object
     h: object
     n: object  # unit vector ray -> light, perpendicular to d
+    t_h64: object = None  # t_h and h in double precision
+    h64: object = None
 
     @staticmethod
     def of(o, d, p) -> "Geometry":
@@ -129,17 +131,24 @@ class Geometry:
         # if the light is on the ray line, any unit vector perpendicular to d serves as n
         n = dr.select(h_raw > 0.5 * H_EPS * scale, e / dr.maximum(h_raw, 1e-300),
                       _any_perpendicular(dd))
-        return Geometry(o, A3(dd), p, F(t_h), F(h), A3(n))
+        geo = Geometry(o, A3(dd), p, F(t_h), F(h), A3(n))
+        geo.t_h64, geo.h64 = t_h, h
+        return geo
 
     def r(self, t):
-        dt = t - self.t_h
-        return dr.sqrt(dr.fma(dt, dt, self.h * self.h))
+        """Distance to the light at ray parameter t (t - t_h formed in double precision: a light
+        very close to the ray near a segment end needs t - t_h to far better than float32 of t)."""
+        F = type(t)
+        t64 = type(self.t_h64)(t)
+        dt = t64 - self.t_h64
+        return F(dr.sqrt(dr.fma(dt, dt, self.h64 * self.h64)))
 
     def v(self, t):
         """v for any finite t (near: h/(r - dt) <= 1; far: (r + dt)/h = -1/w >= 1)."""
-        dt = t - self.t_h
-        r = self.r(t)
-        return dr.select(dt <= 0, self.h / (r - dt), (r + dt) / self.h)
+        F = type(t)
+        dt = type(self.t_h64)(t) - self.t_h64
+        r = dr.sqrt(dr.fma(dt, dt, self.h64 * self.h64))
+        return F(dr.select(dt <= 0, self.h64 / (r - dt), (r + dt) / self.h64))
 
     def point_v(self, v):
         """(t, x, wl, mu) at parameter v: wl = unit direction light -> x, mu = dot(to light, d)."""
@@ -457,9 +466,10 @@ def _short_fix(out, geo, t_a, t_b, medium, angular_fn):
     """Where the endpoint differences cancel catastrophically, use a Gauss rule instead.
 
     * ``short``: a segment shorter than :data:`SHORT` times its distance scale; Gauss–Legendre in t.
-    * ``aligned``: the light lies near the ray *line* (h < :data:`ALIGNED` × its distance to the
-      segment) but outside the segment: every endpoint term is ~π/2 and their difference is lost
-      to rounding. The integrand is smooth in s = 1/|t - t_h| (dt/r² ≈ ds), so a few Gauss points
+    * ``aligned``: the segment lies on one side of the light and subtends less than
+      :data:`ALIGNED` (half-angle units of atan v) as seen from it (the light near the ray *line*, or
+      far from a short segment): every endpoint term is ~π/2 and their difference is lost to
+      rounding. The integrand is smooth in s = 1/|t - t_h| (dt/r² ≈ ds), so a few Gauss points
       in s are exact to float rounding (this also covers t_b = ∞: s runs to 0).
     """
     F = type(geo.h)
@@ -468,8 +478,10 @@ def _short_fix(out, geo, t_a, t_b, medium, angular_fn):
     short = dr.isfinite(t_b) & (length < SHORT * scale)
     near_side = t_b < geo.t_h
     far_side = t_a > geo.t_h
-    dist = dr.select(near_side, geo.t_h - t_b, t_a - geo.t_h)
-    aligned = ~short & (near_side | far_side) & (geo.h < ALIGNED * dist)
+    # the angle the segment subtends at the light: atan(v) spans it (dt/r^2 = 2 dv/(1+v^2)/h)
+    v_lo, v_hi = geo.v(t_a), geo.v(dr.select(dr.isfinite(t_b), t_b, geo.t_h))
+    span = dr.abs(dr.atan(dr.select(dr.isfinite(t_b), v_hi, dr.inf)) - dr.atan(v_lo))
+    aligned = ~short & (near_side | far_side) & (span < ALIGNED)
     # s-range: near side s = 1/(t_h - t) on [1/(t_h - t_a), 1/(t_h - t_b)]; far side s = 1/(t - t_h)
     # on [1/(t_b - t_h), 1/(t_a - t_h)] (0 for t_b = inf)
     s_lo = dr.select(near_side, 1.0 / dr.maximum(geo.t_h - t_a, 1e-30),
@@ -488,14 +500,21 @@ def _short_fix(out, geo, t_a, t_b, medium, angular_fn):
         # the discarded branch, which reverse-mode AD would otherwise turn into NaN gradients
         t = dr.select(short, t_a + 0.5 * L * (1.0 + float(tj)), dr.select(aligned, t_s, t_a))
         weight = float(wj) * dr.select(short, 0.5 * L, dr.select(aligned, hs / (sv * sv), 0.0))
-        x = geo.o + t * geo.d
-        to_l = geo.p - x
-        r = dr.maximum(dr.norm(to_l), 1e-30)
-        fv = angular_fn(-to_l / r, dr.dot(to_l, geo.d) / r)
+        # relative to the closest point (absolute positions round away short segments far from
+        # the origin): p - x(t) = h n - (t - t_h) d
+        dt_ = t - geo.t_h
+        r = dr.maximum(geo.r(t), 1e-30)
+        to_l = (geo.h * geo.n - dt_ * geo.d) / r
+        fv = angular_fn(-to_l, -dt_ / r)
         for c, ss in enumerate(medium.sigma_s):
             st = medium.sigma_t[0 if medium.grey else c]
             acc[c] += weight * ss * fv[c] * dr.exp(-st * (t + r)) / (r * r)
-    return [dr.select(short | aligned, a, o) for a, o in zip(acc, out)]
+    # A zero-length segment scatters nothing; radiance is never negative (a light exactly on the
+    # segment, where the integral diverges, gives a large finite value or, if rounding drove the
+    # closed form below zero, 0 — documented in the README's accuracy table).
+    empty = ~(length > 0)
+    return [dr.select(empty, 0.0, dr.maximum(dr.select(short | aligned, a, o), 0.0))
+            for a, o in zip(acc, out)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -518,12 +537,24 @@ def evaluate_numpy(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g: float = 0.
     o, d, p = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (o, d, p))
     n = max(len(o), len(d), len(p))
 
+    dt = np.float64 if double else np.float32
+
+    def aligned(x):
+        # Dr.Jit maps numpy memory without copying and the buffer's alignment enters the kernel
+        # hash: 64-byte aligned copies keep one kernel for every call with the same settings
+        x = np.ascontiguousarray(x, dtype=dt).ravel()
+        buf = np.empty(x.size + 64, dtype=dt)
+        off = (-buf.ctypes.data % 64) // buf.itemsize
+        out = buf[off:off + x.size]
+        out[...] = x
+        return out
+
     def arr(x):
-        return F(np.broadcast_to(np.asarray(x, dtype=float), (n,)).copy())
+        return F(aligned(np.broadcast_to(np.asarray(x, dtype=float), (n,))))
 
     def vec(x):
         x = np.broadcast_to(x, (n, 3))
-        return A3(*(F(x[:, k].copy()) for k in range(3)))
+        return A3(*(F(aligned(x[:, k])) for k in range(3)))
 
     O, D, P = vec(o), vec(d), vec(p)
     med = Medium([arr(sigma_t)], [arr(sigma_s)])

@@ -410,7 +410,15 @@ class RenderResult:
 def _render_once(scene, spp: int, seed: int) -> np.ndarray:
     import mitsuba as mi
 
-    img = mi.render(scene, spp=int(spp), seed=int(seed) & 0xFFFFFFFF)
+    try:
+        img = mi.render(scene, spp=int(spp), seed=int(seed) & 0xFFFFFFFF)
+    except RuntimeError as e:  # mi.render wraps the integrator's SceneError: unwrap it
+        cause = e
+        while cause is not None and cause.__class__.__name__ != "SceneError":
+            cause = cause.__cause__ or cause.__context__
+        if cause is not None:
+            raise SceneError(str(cause)) from e
+        raise
     a = np.array(img, dtype=np.float32)
     return a[..., None] if a.ndim == 2 else a
 

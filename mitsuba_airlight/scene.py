@@ -304,15 +304,12 @@ class SceneModel:
             if m is not None:
                 media.append(m)
         for sh in scene.shapes():
-            if sh.is_emitter():
-                pass
             for m in (sh.interior_medium(), sh.exterior_medium()):
                 if m is not None:
                     media.append(m)
         self.media: List[MediumModel] = []
         for m in media:
-            if not any(mm.medium is m or mm.medium.ptr == m.ptr for mm in self.media) if hasattr(m, "ptr") \
-                    else not any(mm.medium is m for mm in self.media):
+            if self.medium_model(m) is None:
                 mm = MediumModel(m, _name(m))
                 mm.validate()
                 self.media.append(mm)
@@ -320,7 +317,7 @@ class SceneModel:
         self._assign_lights()
 
     def medium_model(self, m) -> Optional[MediumModel]:
-        for mm in self.media:
+        for mm in getattr(self, "media", []):
             if mm.medium is m or (hasattr(m, "ptr") and mm.medium.ptr == m.ptr):
                 return mm
         return None
@@ -338,8 +335,6 @@ class SceneModel:
                 if not bool(dr.all(si.is_valid())):
                     continue
                 if bool(dr.all(si.is_medium_transition())):
-                    leaving = float(_values(dr.dot(si.n, ray.d))[0]) > 0
-                    sh = si.shape
                     target = si.target_medium(-ray.d)  # the side the ray came from
                     ms = [mm for mm in self.media
                           if bool(dr.all(target == mi.MediumPtr(mm.medium)))]

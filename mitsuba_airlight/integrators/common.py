@@ -50,8 +50,8 @@ class AnalyticBase(mi.SamplingIntegrator):
     def sample(self, scene, sampler, ray, medium=None, active=True):
         model = self.model(scene)
         # re-validate parameters that params.update() may have changed
-        for mm in model.media:
-            mm.validate()
+        for obj in model.media + model.lights:
+            obj.validate()
         ray = mi.Ray3f(ray)
         active = mi.Bool(active)
         medium = mi.MediumPtr(medium) if medium is not None else dr.zeros(mi.MediumPtr)

@@ -1,0 +1,294 @@
+"""Bad input: every invalid scene, parameter or environment gives a clear error naming the offender.
+
+Where Mitsuba itself rejects the input at load time (|g| >= 1, an RGB albedo outside [0, 1]) its
+message is checked; where Mitsuba accepts it, the ``airlight`` integrator must raise
+:class:`mitsuba_airlight.scene.SceneError` naming the plugin and the parameter, at the first render
+(``integrator.render``; ``mi.render`` wraps it in a ``RuntimeError`` whose ``__cause__`` it is) and
+after ``params.update()``. The command line is run as a real subprocess (``python -m mitsuba_airlight``):
+exit code 2 and one ``airlight: error: ...`` line, no traceback.
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+
+from mitsuba_airlight.render import ensure_variant
+
+ensure_variant("llvm_ad_rgb")
+
+import mitsuba_airlight  # noqa: E402
+from mitsuba_airlight import AirlightEnvironmentError, check_llvm_version  # noqa: E402
+from mitsuba_airlight.scene import SceneError  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+POINT = ROOT / "scenes" / "point_fog.xml"
+
+
+def scene_dict(medium=None, emitter=None, phase=None, extra=None, integrator=None):
+    med = dict(medium or {"type": "homogeneous", "sigma_t": 0.5, "albedo": 0.8})
+    med.setdefault("id", "fog")
+    if phase is not None:
+        med["phase"] = phase
+    d = {"type": "scene", "integrator": integrator or {"type": "airlight"},
+         "sensor": {"type": "perspective", "medium": med,
+                    "to_world": mi.ScalarTransform4f().look_at([0, 0, -4], [0, 0, 0], [0, 1, 0]),
+                    "film": {"type": "hdrfilm", "width": 4, "height": 4},
+                    "sampler": {"type": "independent", "sample_count": 1}},
+         "light": emitter or {"type": "point", "position": [0, 0, 1], "intensity": {"type": "rgb", "value": 1.0}}}
+    d.update(extra or {})
+    return d
+
+
+def spot(cutoff=20.0, beam=10.0):
+    return {"type": "spot", "cutoff_angle": cutoff, "beam_width": beam,
+            "to_world": mi.ScalarTransform4f().look_at([0, 0, 1], [0, 0, -1], [0, 1, 0])}
+
+
+def render_error(scene) -> SceneError:
+    """The SceneError of the first render (integrator.render, as mi.render calls it)."""
+    with pytest.raises(SceneError) as ei:
+        scene.integrator().render(scene, scene.sensors()[0])
+    return ei.value
+
+
+def assert_names(err, *words):
+    msg = str(err)
+    assert "\n" not in msg.strip(), f"not one line: {msg!r}"
+    for w in words:
+        assert w in msg, f"{w!r} not in {msg!r}"
+
+
+# ---------------------------------------------------------------------------------------------
+# media
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("medium, words", [
+    ({"type": "homogeneous", "sigma_t": -0.5, "albedo": 0.8}, ("sigma_t", ">= 0", "-0.5")),
+    ({"type": "homogeneous", "sigma_t": float("nan"), "albedo": 0.8}, ("sigma_t", "finite")),
+    ({"type": "homogeneous", "sigma_t": 0.5, "albedo": 0.8, "scale": -1.0}, ("scale", ">= 0", "-1")),
+    ({"type": "homogeneous", "sigma_t": 0.5, "albedo": 1.5}, ("albedo", "[0, 1]", "1.5")),
+    ({"type": "homogeneous", "sigma_t": 0.5, "albedo": -0.1}, ("albedo", "[0, 1]", "-0.1")),
+], ids=["negative_sigma_t", "nan_sigma_t", "negative_scale", "albedo_above_1", "albedo_below_0"])
+def test_invalid_medium_parameter_names_medium_and_parameter(medium, words):
+    scene = mi.load_dict(scene_dict(medium))   # Mitsuba accepts these
+    assert_names(render_error(scene), "airlight", "medium 'fog'", "HomogeneousMedium", *words)
+
+
+def test_mi_render_chains_the_scene_error():
+    """mi.render (a dr.custom op) re-raises as RuntimeError; the SceneError is its __cause__."""
+    scene = mi.load_dict(scene_dict({"type": "homogeneous", "sigma_t": -0.5, "albedo": 0.8}))
+    with pytest.raises(RuntimeError) as ei:
+        mi.render(scene)
+    cause = ei.value.__cause__ or ei.value.__context__
+    assert isinstance(cause, SceneError) and "sigma_t" in str(cause)
+
+
+def test_rgb_albedo_above_one_rejected_by_mitsuba():
+    with pytest.raises(RuntimeError) as ei:
+        mi.load_dict(scene_dict({"type": "homogeneous", "sigma_t": 0.5,
+                                 "albedo": {"type": "rgb", "value": [0.5, 1.2, 0.3]}}))
+    msg = str(ei.value)
+    assert "homogeneous" in msg and "1.2" in msg and "[0, 1]" in msg, msg
+
+
+def test_albedo_updated_out_of_range_is_caught():
+    scene = mi.load_dict(scene_dict())
+    scene.integrator().render(scene, scene.sensors()[0])
+    p = mi.traverse(scene)
+    p["sensor.medium.albedo.value.value"] = mi.Float(1.5)
+    p.update()
+    assert_names(render_error(scene), "medium 'fog'", "albedo", "1.5")
+
+
+@pytest.mark.parametrize("g", [1.0, -1.0, 1.2])
+def test_hg_g_out_of_range_rejected_by_mitsuba(g):
+    with pytest.raises(RuntimeError) as ei:
+        mi.load_dict(scene_dict(phase={"type": "hg", "g": g}))
+    msg = str(ei.value)
+    assert "HGPhaseFunction" in msg and "asymmetry parameter" in msg and "(-1, 1)" in msg, msg
+
+
+@pytest.mark.parametrize("g", [1.0, -1.0])
+def test_hg_g_updated_to_one_names_g(g):
+    scene = mi.load_dict(scene_dict(phase={"type": "hg", "g": 0.5}))
+    scene.integrator().render(scene, scene.sensors()[0])
+    p = mi.traverse(scene)
+    p["sensor.medium.phase_function.g"] = g
+    p.update()
+    assert_names(render_error(scene), "medium 'fog'", "'g'", "|g| < 1")
+
+
+def _grid(value=0.5):
+    return {"type": "gridvolume", "grid": mi.VolumeGrid(np.full((2, 2, 2, 1), value, np.float32))}
+
+
+def test_heterogeneous_medium_rejected():
+    scene = mi.load_dict(scene_dict({"type": "heterogeneous", "sigma_t": _grid(), "albedo": 0.8}))
+    assert_names(render_error(scene), "medium 'fog'", "HeterogeneousMedium", "not homogeneous", "volpath")
+
+
+def test_homogeneous_medium_with_grid_albedo_rejected():
+    scene = mi.load_dict(scene_dict({"type": "homogeneous", "sigma_t": 0.5, "albedo": _grid()}))
+    assert_names(render_error(scene), "medium 'fog'", "'sigma_t' and 'albedo'", "volume grids")
+
+
+# ---------------------------------------------------------------------------------------------
+# lights
+# ---------------------------------------------------------------------------------------------
+def test_spot_beam_wider_than_cutoff_rejected():
+    scene = mi.load_dict(scene_dict(emitter=spot(20.0, 30.0)))
+    assert_names(render_error(scene), "spot light 'light'", "beam_width", "cutoff_angle", "30", "20")
+
+
+def test_spot_beam_updated_wider_than_cutoff_before_first_render():
+    scene = mi.load_dict(scene_dict(emitter=spot(20.0, 10.0)))
+    p = mi.traverse(scene)
+    p["light.beam_width"] = 25.0
+    p.update()
+    assert_names(render_error(scene), "spot light 'light'", "beam_width", "25")
+
+
+def test_spot_beam_updated_wider_than_cutoff_after_first_render():
+    scene = mi.load_dict(scene_dict(emitter=spot(20.0, 10.0)))
+    scene.integrator().render(scene, scene.sensors()[0])
+    p = mi.traverse(scene)
+    p["light.beam_width"] = 25.0
+    p.update()
+    assert_names(render_error(scene), "spot light 'light'", "beam_width", "25")
+
+
+UNSUPPORTED = {
+    "area": ({"shape": {"type": "sphere", "emitter": {"type": "area"}}}, "AreaLight"),
+    "constant": ({"env": {"type": "constant"}}, "ConstantBackgroundEmitter"),
+    "envmap": ({"env": {"type": "envmap", "bitmap": mi.Bitmap(np.ones((4, 8, 3), np.float32))}},
+               "EnvironmentMapEmitter"),
+    "directional": ({"sun": {"type": "directional", "direction": [0, 0, 1]}}, "DirectionalEmitter"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(UNSUPPORTED))
+def test_unsupported_emitter_named(kind):
+    extra, cls = UNSUPPORTED[kind]
+    scene = mi.load_dict(scene_dict(extra=extra))
+    assert_names(render_error(scene), "airlight", "emitter", cls, "not supported", "'point' and 'spot'",
+                 'unsupported="ignore"')
+
+
+@pytest.mark.parametrize("kind", ["directional", "constant"])
+def test_unsupported_emitter_ignored_on_request(kind):
+    extra, _ = UNSUPPORTED[kind]
+    scene = mi.load_dict(scene_dict(extra=extra, integrator={"type": "airlight", "unsupported": "ignore"}))
+    img = np.asarray(scene.integrator().render(scene, scene.sensors()[0]))
+    assert np.all(np.isfinite(img)) and img.max() > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# integrator parameters, variant, libLLVM
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("spec, words", [
+    ({"type": "airlight", "degree": 40}, ("degree", "[0, 32]", "40")),
+    ({"type": "airlight", "unsupported": "maybe"}, ("unsupported", "'error' or 'ignore'", "maybe")),
+])
+def test_bad_integrator_parameter(spec, words):
+    with pytest.raises(Exception) as ei:
+        mi.load_dict(scene_dict(integrator=spec))
+    for w in words:
+        assert w in str(ei.value), str(ei.value)
+
+
+def test_variant_without_llvm_rejected():
+    try:
+        with pytest.raises(AirlightEnvironmentError) as ei:
+            mitsuba_airlight.register("scalar_rgb")
+        msg = str(ei.value)
+        assert "scalar_rgb" in msg and "not supported" in msg and "llvm_ad_rgb" in msg, msg
+    finally:
+        mi.set_variant("llvm_ad_rgb")   # register() switched the variant before refusing it
+        mitsuba_airlight.register()
+
+
+@pytest.mark.parametrize("version", [(15, 0, 7), (14, 0, 6), (17, 0, 6)])
+def test_old_libllvm_rejected(version):
+    with pytest.raises(AirlightEnvironmentError) as ei:
+        check_llvm_version(version)
+    msg = str(ei.value)
+    assert ".".join(map(str, version)) in msg and "libllvm19" in msg and "DRJIT_LIBLLVM_PATH" in msg, msg
+
+
+def test_missing_libllvm_rejected():
+    with pytest.raises(AirlightEnvironmentError, match="no libLLVM"):
+        check_llvm_version(None)
+
+
+@pytest.mark.parametrize("version", [(18, 1, 8), (19, 1, 7)])
+def test_recent_libllvm_accepted(version):
+    check_llvm_version(version)
+
+
+# ---------------------------------------------------------------------------------------------
+# the command line, as a subprocess: exit code 2 and one error line
+# ---------------------------------------------------------------------------------------------
+def cli(*args, cwd=None):
+    p = subprocess.run([sys.executable, "-m", "mitsuba_airlight", *map(str, args)], capture_output=True,
+                       text=True, timeout=300, cwd=cwd)
+    errs = [ln for ln in p.stderr.splitlines() if ln.startswith("airlight: error:")]
+    return p.returncode, p.stderr, errs
+
+
+def assert_cli_error(rc, stderr, errs, *words):
+    assert rc == 2, f"exit code {rc}: {stderr}"
+    assert len(errs) == 1, stderr
+    assert "Traceback" not in stderr, stderr
+    for w in words:
+        assert w in errs[0], (w, errs[0])
+
+
+TINY = ["--res", "4x4", "--spp", "1", "-q"]
+
+
+def test_cli_malformed_xml(tmp_path):
+    bad = tmp_path / "bad.xml"
+    bad.write_text('<scene version="3.0.0">\n  <emitter type="point">\n</scene>\n')
+    assert_cli_error(*cli("render", bad, "-o", tmp_path / "o.exr", *TINY), "malformed XML", "bad.xml", "line 3")
+
+
+def test_cli_unreadable_xml(tmp_path):
+    bad = tmp_path / "binary.xml"
+    bad.write_bytes(b"\xff\xfe\x00<scene>\x80\x81")
+    assert_cli_error(*cli("render", bad, "-o", tmp_path / "o.exr", *TINY), "cannot read scene file", "binary.xml")
+
+
+def test_cli_scene_is_a_directory(tmp_path):
+    d = tmp_path / "scene.xml"
+    d.mkdir()
+    assert_cli_error(*cli("render", d, "-o", tmp_path / "o.exr", *TINY), "is a directory")
+
+
+def test_cli_missing_output_directory(tmp_path):
+    out = tmp_path / "nope" / "deeper" / "o.exr"
+    assert_cli_error(*cli("render", POINT, "-o", out, *TINY), "does not exist", "nope")
+    assert not (tmp_path / "nope").exists()
+
+
+def test_cli_existing_output_needs_force(tmp_path):
+    out = tmp_path / "o.exr"
+    out.write_bytes(b"old")
+    assert_cli_error(*cli("render", POINT, "-o", out, "--integrator", "volpath", *TINY),
+                     "already exists", "--force")
+    assert out.read_bytes() == b"old"
+
+
+@pytest.mark.xfail(strict=True, reason="Mitsuba rejects a negative rgb sigma_t at load: the CLI prints one "
+                                       "line with the file, line and medium plugin, but Mitsuba's message "
+                                       "does not name the parameter (to do: quote the XML element)")
+def test_cli_invalid_medium_is_one_line(tmp_path):
+    text = POINT.read_text()
+    import re
+    bad = tmp_path / "neg.xml"
+    bad.write_text(re.sub(r'(<\w+ name="sigma_t" value=")[^"]*"', r'\g<1>-1"', text, count=1))
+    assert_cli_error(*cli("render", bad, "-o", tmp_path / "o.exr", *TINY), "sigma_t", "medium")

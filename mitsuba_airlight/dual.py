@@ -81,6 +81,8 @@ SHORT = 1e-3
 ALIGNED = 1e-2
 #: halves shorter than this (in v or w) take no line terms (see inscatter)
 LINE_MIN = 0.1
+#: the "large finite value" returned where the integral diverges (a light exactly on the segment)
+LARGE = 1e30
 #: default degree K of the residual fits: meets the accuracy targets (README, scripts/degree_table.py)
 DEFAULT_DEGREE = 6
 #: Gauss points of the short/aligned fallback rule
@@ -513,8 +515,14 @@ def _short_fix(out, geo, t_a, t_b, medium, angular_fn):
     # segment, where the integral diverges, gives a large finite value or, if rounding drove the
     # closed form below zero, 0 — documented in the README's accuracy table).
     empty = ~(length > 0)
-    return [dr.select(empty, 0.0, dr.maximum(dr.select(short | aligned, a, o), 0.0))
-            for a, o in zip(acc, out)]
+    res = []
+    for a, o in zip(acc, out):
+        v = dr.select(short | aligned, a, o)
+        # non-finite only where the integral diverges (light on the segment) or a flushed
+        # denormal divides: report the documented large finite value
+        v = dr.select(dr.isfinite(v), dr.maximum(v, 0.0), LARGE)
+        res.append(dr.select(empty, 0.0, dr.minimum(v, LARGE)))
+    return res
 
 
 # --------------------------------------------------------------------------------------------

@@ -601,6 +601,9 @@ def _check_minimal(case, g, bound, cone=None):
     assert np.isfinite(got) and got >= 0, got
     if bound != "finite":
         ref = run_reference(case, g, cone)
+        if 0.0 < ref < FLT_MIN:  # subnormal: kernels may flush it (FTZ after mi.render)
+            assert got <= FLT_MIN, (got, ref)
+            return
         assert abs(got - ref) <= bound * ref, (got, ref, abs(got - ref) / ref)
 
 

@@ -13,7 +13,8 @@ Method (issue 7)
   rounds and the median of the repeats is ``time_s``. A Monte Carlo run whose kernel is already
   compiled (the sample count is an opaque variable) and that takes > 1 s is timed by that one call.
 * **Error.** ``rel_rmse = ||img - ref||_2 / ||ref||_2`` over all pixels and channels.
-* **Reference.** ``raymarch`` with ``rule = gauss`` at ``--ref-steps`` (default 4096) Gauss–Legendre
+* **Reference.** ``raymarch`` with ``rule = gauss`` at ``--ref-steps`` (default 2048; at 4096 its
+  float32 nodes reach θ = π/2 on infinite segments and NaN-guarded pixels come out 0) Gauss–Legendre
   nodes in the equiangular angle, per light (an independent deterministic quadrature; airlight itself is
   never the reference). For scenes with a single point light in unbounded fog (point_fog, hg_halo) it is
   checked against the float64 quadrature :func:`mitsuba_airlight.reference.inscatter` on
@@ -68,7 +69,7 @@ class RayBatch:
         if pixels is None:
             n = self.W * self.H * spp
             idx = dr.arange(mi.UInt32, n)
-            pix = idx // dr.opaque(mi.UInt32, spp) if spp > 1 else idx
+            pix = idx // dr.opaque(mi.UInt32, spp)  # opaque: one kernel for every spp
         else:
             pix = mi.UInt32(np.asarray(pixels, dtype=np.uint32))
         Wo = dr.opaque(mi.UInt32, self.W)
@@ -281,31 +282,31 @@ def bench_scene(name: str, res, args) -> dict:
     # Monte Carlo: powers of 4 of spp until the budget is spent
     for m, spec in mc_list:
         spent = 0.0
-        last = None
+        last_t = None
         for spp in _pow4(1, args.max_spp):
-            if last is not None and spent + 4.2 * last.first_s > args.mc_budget:
+            if last_t is not None and spent + 4.2 * last_t > args.mc_budget:
                 log(f"  {m}: stop before {spp} spp (budget {args.mc_budget:.0f} s)")
                 break
-            kern = f"{m}{'1' if spp == 1 else 'n'}"
-            c = Config(m, spp, dict(spec), spp=spp, kernel=kern, mc=True)
+            c = Config(m, spp, dict(spec), spp=spp, kernel=m, mc=True)
             first_call(c)
             spent += c.first_s
+            if spp <= 4:  # the kernel compiles here: time a second call for the budget forecast
+                t = time.perf_counter()
+                batch.render(integ_of(c), spp=spp, seed=seed + 1)
+                c.times.append(time.perf_counter() - t)
+                spent += c.times[-1]
             cfgs.append(c)
-            last = c
+            last_t = c.time_s
         images[m] = None
 
     # interleaved timing rounds
-    warmed = set()
     for c in cfgs:
-        if c.mc and c.kernel in warmed and c.first_s > 1.0:
-            c.times = [c.first_s]  # kernel was compiled already: the first call is a timed run
-        warmed.add(c.kernel)
+        if c.mc and not c.times and c.first_s > 1.0:
+            c.times = [c.first_s]  # its kernel was compiled at a lower spp: the first call is a timed run
     t_rounds = time.perf_counter()
     for r in range(args.repeats):
         for c in cfgs:
-            if c.mc and c.first_s > 1.0 and c.times == [c.first_s]:
-                continue
-            if c.first_s > args.max_repeat_s and len(c.times) >= 1:
+            if len(c.times) > r or (c.first_s > args.max_repeat_s and c.times):
                 continue
             t = time.perf_counter()
             batch.render(integ_of(c), spp=c.spp, seed=seed + 1 + r)
@@ -614,6 +615,8 @@ def plot(path: Path, results: list[dict]) -> None:
         log("matplotlib not installed: no plot")
         return
     n = len(results)
+    if n == 0:
+        return
     cols = min(n, 2)
     rows = math.ceil(n / cols)
     fig, axs = plt.subplots(rows, cols, figsize=(6.5 * cols, 4.8 * rows), squeeze=False)
@@ -725,8 +728,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-spp", type=int, default=None, help="largest MC spp (powers of 4 from 1; default 4096)")
     p.add_argument("--max-steps", type=int, default=None, help="largest raymarch steps (powers of 4 from 4; default 1024)")
     p.add_argument("--mc-budget", type=float, default=None, metavar="S",
-                   help="seconds per MC method per scene: stop raising spp beyond it (default 12)")
-    p.add_argument("--ref-steps", type=int, default=4096, help="reference raymarch-gauss nodes (default 4096)")
+                   help="seconds per MC method per scene: stop raising spp beyond it (default 20)")
+    p.add_argument("--ref-steps", type=int, default=2048,
+                   help="reference raymarch-gauss nodes (default 2048: at 4096 float32 nodes raymarch returns 0 "
+                        "on some infinite rays)")
     p.add_argument("--check-rays", type=int, default=100,
                    help="pixel-centre rays checked against reference.inscatter (default 100; 0 = none)")
     p.add_argument("--repeats", type=int, default=None, help="timed repeats per configuration (default 3)")
@@ -756,7 +761,7 @@ def _finish_args(a) -> None:
     a.degrees = a.degrees or ([2, 6, 16] if q else list(DEFAULT_DEGREES))
     a.max_spp = a.max_spp or (256 if q else 4096)
     a.max_steps = a.max_steps or (256 if q else 1024)
-    a.mc_budget = a.mc_budget if a.mc_budget is not None else (3.0 if q else 12.0)
+    a.mc_budget = a.mc_budget if a.mc_budget is not None else (3.0 if q else 20.0)
     a.repeats = a.repeats or (2 if q else 3)
     a.target_res = a.target_res or (256 if q else 512)
     a.target_rounds = a.target_rounds or (3 if q else 7)
@@ -788,6 +793,8 @@ def run_bench(args) -> int:
     md = markdown(results, targets, args, runtime)
     (out / "bench.md").write_text(md, encoding="utf-8")
     print(md)
+    if not results:
+        write_csv(out / "bench.csv", results)
     files = ["bench.csv", "bench.png", "bench.md"] + (["scaling.csv", "scaling.png"] if args.scaling else [])
     print(f"bench: {runtime:.0f} s; outputs: " + ", ".join(str(out / f) for f in files if (out / f).exists()))
     return 0

@@ -150,6 +150,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--passes", type=int, default=None,
                    help="volpath passes for the standard error (default: 16, or one per spp if fewer)")
     s.set_defaults(func=cmd_compare)
+
+    # the commands of the other tools register themselves (one module per idea)
+    import importlib
+    for name in ("animate", "bench"):
+        importlib.import_module(f"{__package__}.{name}").add_parser(sub)
     return p
 
 

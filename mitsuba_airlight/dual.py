@@ -529,6 +529,19 @@ def _short_fix(out, geo, t_a, t_b, medium, angular_fn):
 # A numpy front end (tests, benchmarks, the float64 path)
 # --------------------------------------------------------------------------------------------
 
+def aligned_buffer(x, dtype):
+    """A copy of ``x`` in a 64-byte aligned numpy buffer. Dr.Jit maps numpy memory without copying
+    and the buffer's alignment enters the kernel hash: aligned copies keep one kernel for every call
+    with the same settings."""
+    import numpy as np
+    x = np.ascontiguousarray(x, dtype=dtype).ravel()
+    buf = np.empty(x.size + 64, dtype=dtype)
+    off = (-buf.ctypes.data % 64) // buf.itemsize
+    out = buf[off:off + x.size]
+    out[...] = x
+    return out
+
+
 def evaluate_numpy(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g: float = 0.0, spot=None,
                    degree: int = None, reduced: bool = True, double: bool = False,
                    isotropic_path: bool = True):
@@ -547,22 +560,12 @@ def evaluate_numpy(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g: float = 0.
 
     dt = np.float64 if double else np.float32
 
-    def aligned(x):
-        # Dr.Jit maps numpy memory without copying and the buffer's alignment enters the kernel
-        # hash: 64-byte aligned copies keep one kernel for every call with the same settings
-        x = np.ascontiguousarray(x, dtype=dt).ravel()
-        buf = np.empty(x.size + 64, dtype=dt)
-        off = (-buf.ctypes.data % 64) // buf.itemsize
-        out = buf[off:off + x.size]
-        out[...] = x
-        return out
-
     def arr(x):
-        return F(aligned(np.broadcast_to(np.asarray(x, dtype=float), (n,))))
+        return F(aligned_buffer(np.broadcast_to(np.asarray(x, dtype=float), (n,)), dt))
 
     def vec(x):
         x = np.broadcast_to(x, (n, 3))
-        return A3(*(F(aligned(x[:, k])) for k in range(3)))
+        return A3(*(F(aligned_buffer(x[:, k], dt)) for k in range(3)))
 
     O, D, P = vec(o), vec(d), vec(p)
     med = Medium([arr(sigma_t)], [arr(sigma_s)])
@@ -575,8 +578,10 @@ def evaluate_numpy(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g: float = 0.
             AX = vec(np.asarray(axis, dtype=float))
             cut, bm = math.radians(cutoff), math.radians(beam)
 
+        G = dr.opaque(F, float(g))  # an opaque g: one kernel for every g (the split is Python-level)
+
         def fn(wl, mu):
-            val = angular.hg(mu, g) * I
+            val = angular.hg(mu, G) * I
             if spot is not None:
                 val = val * angular.spot_falloff(dr.dot(wl, AX), cut, bm)
             return [val]
@@ -588,5 +593,5 @@ def evaluate_numpy(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g: float = 0.
             if bm < cut:
                 bp = lambda geo: angular.cone_crossings(O, D, P, AX, math.cos(bm))  # noqa: E731
         L = inscatter(O, D, ta, tb, P, med, fn, degree=degree, reduced=reduced,
-                      breakpoints=bp, peak_g=g if g != 0.0 else None)[0]
+                      breakpoints=bp, peak_g=G if g != 0.0 else None)[0]
     return np.asarray(L.numpy(), dtype=float)

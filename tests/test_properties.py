@@ -54,62 +54,12 @@ f32 = lambda x: np.asarray(x, dtype=np.float32).astype(float)  # noqa: E731
 
 
 # ---------------------------------------------------------------------------------------------
-# The core on numpy batches (dual.evaluate_numpy, with aligned inputs and an array-valued g)
+# The core on numpy batches: dual.evaluate_numpy (aligned input buffers, opaque g: kernels are shared
+# between calls), at the product's default degree unless given
 # ---------------------------------------------------------------------------------------------
-def _aligned(x, dtype) -> np.ndarray:
-    """A copy of ``x`` in a 64-byte aligned buffer (Dr.Jit maps it without copying)."""
-    x = np.ascontiguousarray(x, dtype=dtype).ravel()
-    buf = np.empty(x.size + 64, dtype=dtype)
-    off = (-buf.ctypes.data % 64) // buf.itemsize
-    out = buf[off:off + x.size]
-    out[...] = x
-    return out
-
-
-def core(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g=0.0, spot=None, double=False, degree=8):
-    """:func:`mitsuba_airlight.dual.evaluate_numpy`, except that every input is copied into an aligned
-    buffer and ``g`` is an opaque array (so kernels are shared between calls). ``o, d, p, spot axis``
-    (N, 3); the rest (N,) or scalars. Returns float64 (N,)."""
-    from drjit.llvm.ad import Array3f, Array3f64, Float, Float64
-    F, A3 = (Float64, Array3f64) if double else (Float, Array3f)
-    dt = np.float64 if double else np.float32
-    o, d, p = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (o, d, p))
-    n = max(len(o), len(d), len(p))
-
-    def arr(x):
-        return F(_aligned(np.broadcast_to(np.asarray(x, dtype=float), (n,)), dt))
-
-    def vec(x):
-        x = np.broadcast_to(np.asarray(x, dtype=float), (n, 3))
-        return A3(*(F(_aligned(x[:, k], dt)) for k in range(3)))
-
-    O, D, P = vec(o), vec(d), vec(p)
-    med = dual.Medium([arr(sigma_t)], [arr(sigma_s)])
-    I = arr(intensity)
-    if g == 0.0 and spot is None:
-        return np.asarray(dual.inscatter_isotropic(O, D, arr(t_a), arr(t_b), P, med, [I])[0].numpy(), float)
-    G = dr.opaque(F, float(g))
-    if spot is not None:
-        axis, cutoff, beam = spot
-        AX = vec(axis)
-        cut, bm = math.radians(cutoff), math.radians(beam)
-
-    def fn(wl, mu):
-        val = angular.hg(mu, G) * I
-        if spot is not None:
-            val = val * angular.spot_falloff(dr.dot(wl, AX), cut, bm)
-        return [val]
-
-    bp = None
-    if spot is not None:
-        def bp(geo):
-            out = angular.cone_crossings(O, D, P, AX, math.cos(cut))
-            if bm < cut:
-                out += angular.cone_crossings(O, D, P, AX, math.cos(bm))
-            return out
-    L = dual.inscatter(O, D, arr(t_a), arr(t_b), P, med, fn, degree=degree, breakpoints=bp,
-                       peak_g=G if g != 0.0 else None)[0]
-    return np.asarray(L.numpy(), dtype=float)
+def core(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g=0.0, spot=None, double=False, degree=None):
+    return dual.evaluate_numpy(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g=g, spot=spot,
+                               double=double, degree=degree)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -448,8 +398,8 @@ def run_integrator(kind, cases, light_pos, sigma_t_rgb, albedo, g, axis=None):
         params["light.position"] = _opaque(mi.Point3f, *light_pos)
     params.update()
     c = columns(cases)
-    o = mi.Point3f(*[mi.Float(_aligned(c["o"][:, k], np.float32)) for k in range(3)])
-    d = mi.Vector3f(*[mi.Float(_aligned(c["d"][:, k], np.float32)) for k in range(3)])
+    o = mi.Point3f(*[mi.Float(dual.aligned_buffer(c["o"][:, k], np.float32)) for k in range(3)])
+    d = mi.Vector3f(*[mi.Float(dual.aligned_buffer(c["d"][:, k], np.float32)) for k in range(3)])
     ray = mi.Ray3f(o, d)
     sampler = mi.load_dict({"type": "independent"})
     sampler.seed(0, len(cases))

@@ -28,9 +28,8 @@ ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "scenes"
 POINT = SCENES / "point_fog.xml"
 
-# Integrators the render tests run with. The analytic 'airlight' integrator is being written in
-# parallel: add "airlight" here once `mitsuba_airlight.register()` registers it.
-INTEGRATORS = ["volpath"]
+# Integrators the scenes/commands are exercised with: the ground truth and ours.
+INTEGRATORS = ["volpath", "airlight"]
 
 TINY = ["--res", "16x16", "--spp", "4", "-q"]
 

@@ -15,9 +15,8 @@ SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
 SCENES = sorted(SCENES_DIR.glob("*.xml"))
 EXPECTED = {"lighthouse", "point_fog", "hg_halo", "spot_floor", "chromatic", "fog_box", "street", "thick", "thin"}
 
-# Integrators the scenes are rendered with. Add "airlight" once `mitsuba_airlight.register()`
-# registers it (it is being written in parallel).
-INTEGRATORS = ["volpath"]
+# Integrators the scenes/commands are exercised with: the ground truth and ours.
+INTEGRATORS = ["volpath", "airlight"]
 
 # volpath estimates transmittance by tracking (0 or 1 per shadow ray), so at optical depth ~20 it returns
 # exactly 0 at a few spp: thick.xml is checked for finiteness only with volpath.

@@ -14,7 +14,7 @@ import sys
 import numpy as np
 import pytest
 
-mi = pytest.importorskip("mitsuba")
+import mitsuba as mi  # noqa: E402
 import drjit as dr  # noqa: E402
 
 mi.set_variant("llvm_ad_rgb")

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-mi = pytest.importorskip("mitsuba")
+import mitsuba as mi  # noqa: E402
 
 from mitsuba_airlight import bench  # noqa: E402
 from mitsuba_airlight.render import ensure_variant  # noqa: E402

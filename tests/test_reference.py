@@ -147,7 +147,7 @@ def test_golden_deviations_are_golden_errors():
 
 def test_vs_mpmath():
     """A second, unrelated quadrature engine (tanh-sinh, 25 digits) in t, on two cases."""
-    mp = pytest.importorskip("mpmath")
+    import mpmath as mp
     mp.mp.dps = 25
     for i in (0, next(i for i, c in enumerate(CASES) if c["kind"] == "hg" and c["g"] == 0.6)):
         c = CASES[i]
@@ -462,7 +462,7 @@ def test_spot_falloff_shape():
 
 @pytest.fixture
 def mitsuba_variant():
-    mi = pytest.importorskip("mitsuba")
+    import mitsuba as mi
     prev = mi.variant()
     chosen = None
     for v in ("llvm_ad_rgb", "scalar_rgb"):

@@ -11,9 +11,9 @@ import math
 import numpy as np
 import pytest
 
-mp = pytest.importorskip("mpmath")
-dr = pytest.importorskip("drjit")
-mi = pytest.importorskip("mitsuba")
+import mpmath as mp  # noqa: E402
+import drjit as dr  # noqa: E402
+import mitsuba as mi  # noqa: E402
 
 import drjit.llvm as dl                                   # noqa: E402
 import drjit.llvm.ad as da                                # noqa: E402

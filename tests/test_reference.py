@@ -473,7 +473,7 @@ def mitsuba_variant():
         except Exception:  # pragma: no cover - variant unavailable
             continue
     if chosen is None:
-        pytest.skip("no usable Mitsuba variant")
+        pytest.fail("neither llvm_ad_rgb nor scalar_rgb is available")
     yield mi
     if prev is not None and prev != mi.variant():
         mi.set_variant(prev)

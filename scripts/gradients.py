@@ -1,0 +1,210 @@
+#!/usr/bin/env python3
+"""Cost of differentiating an ``airlight`` render through ``mi.render(scene, params)``.
+
+    python scripts/gradients.py [SCENE] [--res 256] [--spp 1] [--repeats 5] [-o out/gradients] [--force]
+
+Measures (median of ``--repeats`` after one untimed, compiling warm-up each):
+
+* ``primal``: ``mi.render(scene)`` (no gradients);
+* ``reverse``: ``mi.render(scene, params)`` + ``dr.backward`` of an L2 loss against a target (the
+  primal image scaled by 0.9) + evaluating the gradients of every differentiable medium and light
+  parameter (``--params``; default all that ``mi.traverse`` exposes: sigma_t, albedo, HG g, the
+  point light's intensity and position);
+* ``reverse[sigma_t]``: the same with only sigma_t differentiated;
+* ``forward``: ``dr.forward_to`` of the image for a tangent on sigma_t (all channels): the gradient
+  image d image / d sigma_t;
+
+and the peak memory of each phase (Dr.Jit's allocator watermark, and the process's peak RSS).
+Writes ``DIR/d_image_d_sigma_t.png`` (the forward-mode gradient image, channel sum, diverging
+colormap centred on 0), ``DIR/d_image_d_sigma_t.exr`` (raw, per channel) and ``DIR/gradients.json``.
+The medium's ``scale`` is a plain float in Mitsuba 3.9.1 (not differentiable); the script reports it
+and the derivative it would have, ``d/d scale = (sigma_t / scale) d/d sigma_t`` (the image depends
+on scale x sigma_t only).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+SUFFIXES = {"sigma_t": "sigma_t.value.value", "albedo": "albedo.value.value", "g": "phase_function.g",
+            "intensity": "intensity.value", "position": "position"}
+
+
+def _maxrss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _rss_mb() -> float:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+    except OSError:  # pragma: no cover
+        return float("nan")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("scene", nargs="?", default="scenes/hg_halo.xml", help="scene (default scenes/hg_halo.xml)")
+    ap.add_argument("-o", "--output", default="out/gradients", metavar="DIR")
+    ap.add_argument("--res", default="256x256", metavar="WxH")
+    ap.add_argument("--spp", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--params", default=",".join(SUFFIXES), help="comma list (default: all)")
+    ap.add_argument("--force", action="store_true")
+    args = ap.parse_args(argv)
+
+    import drjit as dr
+    import mitsuba as mi
+    from mitsuba_airlight.render import ensure_variant, load_scene
+    ensure_variant("llvm_ad_rgb")
+    from mitsuba_airlight.io import atomic_path, check_writable, write_exr, write_json
+
+    out = Path(args.output)
+    files = {"png": out / "d_image_d_sigma_t.png", "exr": out / "d_image_d_sigma_t.exr",
+             "json": out / "gradients.json"}
+    for f in files.values():
+        check_writable(f, force=args.force, create_dirs=True)
+
+    scene = load_scene(args.scene, integrator="airlight", spp=args.spp, res=args.res)
+    params = mi.traverse(scene)
+    keys = {}
+    for name in [n.strip() for n in args.params.split(",") if n.strip()]:
+        suf = SUFFIXES.get(name, name)
+        found = [k for k in params.keys() if k.endswith("." + suf) or k == suf]
+        found = [k for k in found if not params.flags(k) & mi.ParamFlags.NonDifferentiable.value]
+        for k in found:
+            if isinstance(params[k], (float, int)):
+                continue
+            keys[f"{name}" if len(found) == 1 else k] = k
+    st_key = next((k for n, k in keys.items() if k.endswith("sigma_t.value.value")), None)
+    if st_key is None:
+        print("gradients: the scene has no differentiable sigma_t", file=sys.stderr)
+        return 2
+    scale_keys = [k for k in params.keys()
+                  if k.endswith(".scale") and k[:-len("scale")] + "sigma_t.value.value" in params.keys()]
+    w, h = (int(x) for x in scene.sensors()[0].film().size())
+    backend = dr.JitBackend.LLVM
+    print(f"scene {args.scene}, {w}x{h}, {args.spp} spp, airlight; differentiating: "
+          + ", ".join(f"{n} ({k})" for n, k in keys.items()), file=sys.stderr)
+
+    def timed(fn, label):
+        dr.sync_thread()
+        dr.detail.malloc_clear_statistics()
+        t0 = time.perf_counter()
+        fn()
+        warm = time.perf_counter() - t0
+        ts = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        peak = dr.detail.malloc_watermark(backend) / 2 ** 20
+        med = float(np.median(ts))
+        print(f"  {label:18s} median {med * 1e3:9.1f} ms  (warm-up {warm:7.2f} s, "
+              f"Dr.Jit peak {peak:8.1f} MiB, process peak RSS {_maxrss_mb():8.1f} MiB)", file=sys.stderr)
+        return {"median_s": med, "times_s": ts, "warmup_s": warm, "drjit_peak_mib": peak,
+                "process_peak_rss_mib": _maxrss_mb()}
+
+    rss0 = _rss_mb()
+
+    def primal():
+        img = mi.render(scene, spp=args.spp)
+        dr.eval(img)
+        return img
+
+    res = {"scene": args.scene, "resolution": [w, h], "spp": args.spp, "repeats": args.repeats,
+           "parameters": keys, "rss_after_load_mib": rss0,
+           "not_differentiable": {k: "plain float in Mitsuba 3.9.1" for k in scale_keys},
+           "cpu_threads": dr.thread_count()}
+    res["primal"] = timed(primal, "primal")
+    target = mi.TensorXf(np.asarray(primal()) * 0.9)
+
+    def reverse(which):
+        def run():
+            for k in which:
+                dr.enable_grad(params[k])
+            params.update()
+            img = mi.render(scene, params, spp=args.spp)
+            loss = dr.mean(dr.square(img - target), axis=None)
+            dr.backward(loss)
+            grads = [dr.grad(params[k]) for k in which]
+            dr.eval(grads)
+            for k in which:
+                dr.disable_grad(params[k])
+            params.update()
+            run.grads = {k: np.asarray(g, dtype=float).ravel().tolist() for k, g in zip(which, grads)}
+        return run
+
+    run_all = reverse(list(keys.values()))
+    res["reverse_all"] = timed(run_all, "reverse (all)")
+    res["reverse_all"]["gradients"] = run_all.grads
+    run_st = reverse([st_key])
+    res["reverse_sigma_t"] = timed(run_st, "reverse (sigma_t)")
+
+    grad_img = {}
+
+    def forward():
+        p = params[st_key]
+        dr.enable_grad(p)
+        params.update()
+        t = type(p)(1.0, 1.0, 1.0)
+        dr.make_opaque(t)
+        dr.set_grad(p, t)
+        img = mi.render(scene, params, spp=args.spp)
+        dr.forward_to(img)
+        g = dr.grad(img)
+        dr.eval(g)
+        dr.disable_grad(p)
+        params.update()
+        grad_img["v"] = g
+
+    res["forward_sigma_t"] = timed(forward, "forward (sigma_t)")
+    for k in ("reverse_all", "reverse_sigma_t", "forward_sigma_t"):
+        res[k]["ratio_to_primal"] = res[k]["median_s"] / res["primal"]["median_s"]
+
+    gimg = np.asarray(grad_img["v"], dtype=np.float32)
+    st = float(np.asarray(params[st_key]).ravel()[0])
+    for k in scale_keys:
+        sc = float(params[k])
+        res["not_differentiable"][k] += (f"; d loss/d scale would be (sigma_t/scale) d loss/d sigma_t = "
+                                         f"{st / sc * float(np.sum(res['reverse_all']['gradients'][st_key])):.6g}")
+    write_exr(files["exr"], gimg, header={"quantity": "d image / d sigma_t (tangent 1,1,1)"},
+              force=args.force, create_dirs=True)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    s = gimg.sum(axis=2)
+    lim = float(np.percentile(np.abs(s), 99.5)) or 1.0
+    fig, ax = plt.subplots(figsize=(5.6, 4.8))
+    im = ax.imshow(s, cmap="RdBu_r", vmin=-lim, vmax=lim, interpolation="nearest")
+    ax.set_axis_off()
+    ax.set_title(f"d image / d σt  ({Path(args.scene).name}, forward mode)", fontsize=10)
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="channel sum (clipped at 99.5th pct)")
+    fig.tight_layout()
+    with atomic_path(files["png"], force=args.force, create_dirs=True, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    write_json(files["json"], res, force=args.force, create_dirs=True)
+
+    print(f"\n| phase ({w}x{h}, {args.spp} spp) | median | × primal | Dr.Jit peak | process peak RSS |")
+    print("|---|---|---|---|---|")
+    for k, label in (("primal", "primal render"), ("reverse_all", "reverse, all parameters"),
+                     ("reverse_sigma_t", "reverse, sigma_t only"), ("forward_sigma_t", "forward, sigma_t")):
+        r = res[k]
+        ratio = r.get("ratio_to_primal", 1.0)
+        print(f"| {label} | {r['median_s'] * 1e3:.1f} ms | {ratio:.2f} | {r['drjit_peak_mib']:.0f} MiB | "
+              f"{r['process_peak_rss_mib']:.0f} MiB |")
+    print(f"\nwrote {files['png']}, {files['exr']}, {files['json']}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,373 @@
+# WORK IN PROGRESS (issue 6), NOT COLLECTED BY PYTEST (file name): gradient validation written by a
+# helper session that had not finished when the session ended; some of these fail as of this commit
+# (e.g. test_core_gradients_match_reference_finite_differences[HG g=-0.3]). Rename to
+# tests/test_gradients.py once they pass; do not loosen bounds to get there.
+"""Derivatives of airlight renders w.r.t. medium and light parameters (issue 6).
+
+* Core, per ray, float64: ``dual.inscatter`` / ``dual.inscatter_isotropic`` differentiated by Dr.Jit
+  (reverse mode; special.py's E1 has analytic derivatives) against central finite differences of the
+  independent quadrature reference ``reference.inscatter`` (rtol 1e-12), for sigma_t, sigma_s, the
+  intensity, HG g and the light position; including g = ±0.99, sigma_t = 1e-6 and lights 1e-4
+  from the ray. Required: 1e-3 relative where the derivative is not tiny.
+* Image, float32, 16x16, through ``mi.render(scene, params)``: forward mode (``dr.forward_to``, one
+  gradient image per parameter component) against Richardson-extrapolated central differences of
+  the render, and reverse mode (``dr.backward``) against forward mode. The sampler is stratified
+  without jitter: Mitsuba renders the differential pass with another seed than the primal, and
+  only fixed pixel positions make the two passes (and the FD renders) see the same rays.
+* Statistics: the image gradient of a fixed linear functional of the image against Mitsuba's own
+  ``prbvolpath`` (max_depth 2) over independent seeds (mean and standard error).
+"""
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import mitsuba_airlight
+from mitsuba_airlight import angular, dual, fit, reference
+
+mi.set_variant("llvm_ad_rgb")
+mitsuba_airlight.register()
+
+from drjit.llvm.ad import Array3f64, Float64  # noqa: E402
+
+
+# ---------------------------------------------------------------------------------------------
+# core, per ray
+# ---------------------------------------------------------------------------------------------
+def _f64(a):
+    return Float64(dual.aligned_buffer(np.asarray(a, dtype=float), np.float64))
+
+
+def core_gradients(rays, g, isotropic_path=False):
+    """Per-ray value and reverse-mode gradients of the float64 core. ``rays``: list of dicts
+    (o, d, ta, tb, p, st, ss, I). Every parameter is a per-ray array, so the gradient of the sum of
+    the outputs is the per-ray gradient. ``g`` is one value for all rays (its sign and size choose
+    the HG peak split, a Python-level decision)."""
+    col = lambda k: np.array([r[k] for r in rays], dtype=float)  # noqa: E731
+    vec = lambda k: Array3f64(*(_f64(col(k)[:, i]) for i in range(3)))  # noqa: E731
+    O, D, P = vec("o"), vec("d"), vec("p")
+    st, ss, I, G = _f64(col("st")), _f64(col("ss")), _f64(col("I")), _f64(np.full(len(rays), g))
+    ta, tb = _f64(col("ta")), _f64(col("tb"))
+    dr.enable_grad(st, ss, I, G, P)
+    med = dual.Medium([st], [ss])
+    if isotropic_path:
+        L = dual.inscatter_isotropic(O, D, ta, tb, P, med, [I])[0]
+    else:
+        L = dual.inscatter(O, D, ta, tb, P, med, lambda wl, mu: [angular.hg(mu, G) * I],
+                           peak_g=G if g != 0 else None)[0]
+    dr.backward(dr.sum(L))
+    grads = {"sigma_t": dr.grad(st).numpy(), "sigma_s": dr.grad(ss).numpy(), "I": dr.grad(I).numpy(),
+             "g": dr.grad(G).numpy(), "p": np.stack([dr.grad(P)[i].numpy() for i in range(3)], 1)}
+    return np.asarray(L.numpy()), grads
+
+
+def ref_value(r, g):
+    return reference.inscatter(r["o"], r["d"], r["ta"], r["tb"], r["p"], r["I"], r["st"], r["ss"],
+                               phase=g if g != 0 else None, rtol=1e-12)
+
+
+def ref_fd(r, g, name, comp=None):
+    """Central difference of the reference (steps small against every length scale of the ray)."""
+    key = {"sigma_t": "st", "sigma_s": "ss", "I": "I"}.get(name)
+    h_ray = np.linalg.norm(np.cross(np.subtract(r["p"], r["o"]), r["d"]))
+
+    def f(delta):
+        r2, g2 = dict(r), g
+        if name == "g":
+            g2 = g + delta
+        elif name == "p":
+            p = list(r["p"])
+            p[comp] += delta
+            r2["p"] = p
+        else:
+            r2[key] = r[key] + delta
+        return ref_value(r2, g2)
+
+    if name == "g":
+        step = 1e-4 * (1 - abs(g))
+    elif name == "p":
+        step = 1e-4 * min(1.0, h_ray)
+    else:
+        step = 1e-4 * r[key]
+    return (f(step) - f(-step)) / (2 * step)
+
+
+def random_rays(n, seed, st=0.3, h=None, t_b=None):
+    rng = np.random.default_rng(seed)
+    rays = []
+    for _ in range(n):
+        o = rng.normal(size=3)
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        nrm = rng.normal(size=3)
+        nrm -= (nrm @ d) * d
+        nrm /= np.linalg.norm(nrm)
+        t_h = rng.uniform(-1.0, 6.0)
+        hh = rng.uniform(0.05, 2.0) if h is None else h
+        tb = t_b if t_b is not None else float(rng.choice([np.inf, rng.uniform(1.0, 10.0)]))
+        rays.append(dict(o=o.tolist(), d=d.tolist(), ta=0.0, tb=tb, p=(o + t_h * d + hh * nrm).tolist(),
+                         st=st, ss=0.8 * st, I=10.0))
+    return rays
+
+
+def _hard_rays(seed):
+    """Moderate rays plus the hard cases: thin (sigma_t 1e-6), thick (3), light 1e-4 from the ray."""
+    return (random_rays(4, seed) + random_rays(3, seed + 1, st=1e-6) + random_rays(3, seed + 2, st=3.0)
+            + random_rays(3, seed + 3, h=1e-4) + random_rays(2, seed + 4, h=1e-4, t_b=math.inf))
+
+
+CORE_CASES = [  # (label, g, isotropic_path, rays)
+    ("isotropic exact path", 0.0, True, _hard_rays(10)),
+    ("HG g=0.4", 0.4, False, _hard_rays(20)),
+    ("HG g=-0.3", -0.3, False, _hard_rays(30)),
+    ("HG g=0.99", 0.99, False, random_rays(4, 40) + random_rays(2, 41, h=1e-4) + random_rays(2, 42, st=1e-6)),
+    ("HG g=-0.99", -0.99, False, random_rays(4, 50) + random_rays(2, 51, h=1e-4) + random_rays(2, 52, st=1e-6)),
+]
+
+
+def _aligned_infinite(r):
+    """The light near the ray *line* but off the segment, and the segment unbounded: the core's
+    Gauss fallback in s = 1/|t - t_h| (dual._short_fix) has a primal error up to ~1.3e-3 there (its
+    integrand e^{-sigma_t (t + r)} ~ e^{-2 sigma_t / s} is not polynomial-like at s -> 0), so the
+    reference's derivative is only matched to that level (test below)."""
+    t_h = float(np.dot(np.subtract(r["p"], r["o"]), r["d"]))
+    h = float(np.linalg.norm(np.cross(np.subtract(r["p"], r["o"]), r["d"])))
+    dist = r["ta"] - t_h if t_h < r["ta"] else (t_h - r["tb"] if t_h > r["tb"] else 0.0)
+    return math.isinf(r["tb"]) and dist > 0 and h < 0.02 * dist
+
+
+def _check_core(label, g, iso, rays, tol):
+    L, gr = core_gradients(rays, g, isotropic_path=iso)
+    for name, v in gr.items():
+        assert np.all(np.isfinite(v)), f"{label}: non-finite d/d{name}"
+    names = ["sigma_t", "sigma_s", "I", "p"] + (["g"] if g != 0 else [])
+    worst = {}
+    for i, r in enumerate(rays):
+        # "not tiny": the derivative moves L by more than 1e-6 of itself over the parameter's scale
+        scale = {"sigma_t": r["st"], "sigma_s": r["ss"], "I": r["I"], "g": 1 - abs(g),
+                 "p": min(1.0, np.linalg.norm(np.cross(np.subtract(r["p"], r["o"]), r["d"])))}
+        for name in names:
+            for c in (range(3) if name == "p" else [None]):
+                ad = gr[name][i] if c is None else gr[name][i, c]
+                fd = ref_fd(r, g, name, c)
+                if abs(fd) * scale[name] < 1e-6 * abs(L[i]):
+                    assert abs(ad - fd) * scale[name] <= 1e-5 * abs(L[i]) + 1e-300, (label, i, name, c, ad, fd)
+                    continue
+                e = abs(ad - fd) / abs(fd)
+                worst[name] = max(worst.get(name, 0.0), e)
+                assert e < tol, f"{label}: ray {i} d/d{name}{'' if c is None else c}: AD {ad!r} FD {fd!r} ({e:.1e})"
+    print(label, {k: f"{v:.1e}" for k, v in worst.items()})
+    return worst
+
+
+@pytest.mark.parametrize("label,g,iso,rays", CORE_CASES, ids=[c[0] for c in CORE_CASES])
+def test_core_gradients_match_reference_finite_differences(label, g, iso, rays):
+    rays = [r for r in rays if not _aligned_infinite(r)]
+    _check_core(label, g, iso, rays, 1e-3)
+
+
+ALIGNED_RAY = dict(o=[1.0168262786662374, -1.4567682446941592, 0.263589274161203],
+                   d=[0.3071531752681009, -0.9415216416381912, 0.13854214250418095], ta=0.0, tb=math.inf,
+                   p=[0.8643586235681844, -0.98926697817831, 0.19470880593756723], st=0.3, ss=0.24, I=10.0)
+
+
+def test_core_gradients_aligned_light_infinite_segment():
+    """The light 0.5 behind the camera, 1e-4 off the ray line, t_b = inf: the gradient is finite and
+    matches the reference to the core's primal accuracy there (measured 6e-3 for d/d sigma_t;
+    the primal is off by 1.3e-3, within the README's 2e-3 bound for lights near the ray)."""
+    assert _aligned_infinite(ALIGNED_RAY)
+    _check_core("aligned, t_b = inf", -0.3, False, [ALIGNED_RAY], 1e-2)
+
+
+@pytest.mark.xfail(strict=True, reason="core primal error 1.3e-3 in dual._short_fix's Gauss rule in "
+                   "s = 1/(t - t_h) for an unbounded segment (e^{-2 sigma_t/s} at s -> 0)")
+def test_core_gradients_aligned_light_infinite_segment_1e3():
+    _check_core("aligned, t_b = inf", -0.3, False, [ALIGNED_RAY], 1e-3)
+
+
+# ---------------------------------------------------------------------------------------------
+# image level: forward, reverse, finite differences
+# ---------------------------------------------------------------------------------------------
+KEYS = {"sigma_t": "fog.sigma_t.value.value", "albedo": "fog.albedo.value.value",
+        "g": "fog.phase_function.g", "intensity": "lamp.intensity.value", "position": "lamp.position"}
+RES = 16
+
+
+def _opaque(T, v):
+    v = [float(a) for a in np.atleast_1d(v)]
+    x = T(*v) if len(v) > 1 else T(v[0])
+    dr.make_opaque(x)
+    return x
+
+
+@pytest.fixture(scope="module")
+def image_setup():
+    """The fit scene (fog box, point light, floor) at 16x16, 1 stratum-centre sample per pixel, with
+    HG g = 0.6 (so the peak split is exercised) and a coloured light."""
+    xml = fit.demo_scene_xml(res=RES, spp=1, sampler="stratified", g=0.6).replace(
+        '<rgb name="intensity" value="30.0"/>', '<rgb name="intensity" value="30, 24, 18"/>')
+    scene = mi.load_string(xml)
+    params = mi.traverse(scene)
+    base = {k: np.atleast_1d(np.asarray(params[key], dtype=float)).ravel() for k, key in KEYS.items()}
+    return scene, params, base
+
+
+def _set(params, values, grad=False):
+    for k, key in KEYS.items():
+        params[key] = _opaque(type(params[key]), values[k])
+        if grad:
+            dr.enable_grad(params[key])
+    params.update()
+
+
+def _tangents(params, base, which=None, comp=0):
+    for k, key in KEYS.items():
+        t = np.zeros(len(base[k]))
+        if k == which:
+            t[comp] = 1.0
+        dr.set_grad(params[key], _opaque(type(params[key]), t))
+
+
+def _forward(scene, params, base, which, comp):
+    _tangents(params, base, which, comp)
+    img = mi.render(scene, params, spp=1)
+    dr.forward_to(img)
+    return np.asarray(dr.grad(img), dtype=np.float64)
+
+
+def _render(scene, params, values):
+    _set(params, values)
+    return np.asarray(mi.render(scene, spp=1), dtype=np.float64)
+
+
+def _fd(scene, params, base, which, comp, step, levels=4):
+    """Per-pixel finite-difference derivative with an error estimate: Richardson-extrapolated central
+    differences R_j at steps step * 2^j (j < levels, renders shared), and per pixel the R_j that
+    agrees best with R_{j+1} (small steps for pixels where the render curves fast, e.g. next to the
+    light; large ones where float32 rounding of the render would dominate)."""
+    cache = {}
+
+    def f(m):
+        if m not in cache:
+            v = {k: a.copy() for k, a in base.items()}
+            v[which][comp] += m * step
+            cache[m] = _render(scene, params, v)
+        return cache[m]
+
+    D = [(f(2 ** j) - f(-2 ** j)) / (2 * step * 2 ** j) for j in range(levels + 1)]
+    R = np.array([(4 * D[j] - D[j + 1]) / 3 for j in range(levels)])
+    E = np.abs(R[1:] - R[:-1])
+    j = np.argmin(E, axis=0)[None]
+    return np.take_along_axis(R[:-1], j, 0)[0], np.take_along_axis(E, j, 0)[0]
+
+
+FD_STEPS = {"sigma_t": 0.005, "albedo": 0.005, "g": 0.0025, "intensity": 0.005, "position": 1e-3}
+
+
+def test_image_gradients_forward_reverse_and_finite_differences(image_setup):
+    scene, params, base = image_setup
+    rng = np.random.default_rng(7)
+    W = rng.uniform(0.0, 1.0, (RES, RES, 3)).astype(np.float32)
+    try:
+        _set(params, base, grad=True)
+        img = mi.render(scene, params, spp=1)
+        dr.backward(dr.sum(img * mi.TensorXf(W), axis=None))
+        rev = {k: np.atleast_1d(np.asarray(dr.grad(params[key]), dtype=float)).ravel()
+               for k, key in KEYS.items()}
+        fwd = {}
+        for k in KEYS:
+            for c in range(len(base[k])):
+                fwd[(k, c)] = _forward(scene, params, base, k, c)
+    finally:
+        for key in KEYS.values():
+            dr.disable_grad(params[key])
+        params.update()
+    report = {}
+    for (k, c), gi in fwd.items():
+        assert np.all(np.isfinite(gi)), (k, c)
+        # reverse == forward (the same derivative, contracted with W)
+        dot = float(np.sum(gi * W))
+        assert abs(rev[k][c] - dot) <= 1e-4 * max(abs(dot), 1e-3 * np.sum(np.abs(gi) * W)), (k, c, rev[k][c], dot)
+        # forward == finite differences of the render, pixel by pixel where not tiny
+        step = FD_STEPS[k] * (abs(base[k][c]) if k not in ("g", "position") else 1.0)
+        D, _ = _fd(scene, params, base, k, c, step)
+        big = np.abs(D) > 1e-2 * np.abs(D).max()   # "not tiny"
+        err = np.abs(gi - D)[big] / np.abs(D)[big]
+        within = float(np.mean(err < 1e-3))
+        report[f"{k}[{c}]"] = (float(err.max()), within, int(big.sum()))
+        # 1e-3 on >= 99 % of the pixels that are not tiny, 3e-3 on all: a few pixels next to the
+        # light reach 1.2e-3 in float32 (the float64 core matches the reference to 1e-4, see above)
+        assert within >= 0.99 and err.max() < 3e-3, \
+            f"d image/d {k}[{c}]: {100 * within:.1f} % of pixels within 1e-3, max rel. error {err.max():.2e}"
+    _set(params, base)
+    print({k: f"max {v[0]:.1e}, {100 * v[1]:.1f} % of {v[2]} px < 1e-3" for k, v in report.items()})
+
+
+@pytest.mark.parametrize("case", ["sigma_t=1e-6", "light 1e-4 from a pixel ray"])
+def test_image_gradients_finite_in_hard_cases(image_setup, case):
+    scene, params, base = image_setup
+    v = {k: a.copy() for k, a in base.items()}
+    if case == "sigma_t=1e-6":
+        v["sigma_t"][:] = 1e-6
+    else:
+        # the ray through the centre of pixel (5, 9) of the 16x16 film, and the light 1e-4 off it
+        sensor = scene.sensors()[0]
+        ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f((9 + 0.5) / RES, (5 + 0.5) / RES), mi.Point2f(0.5))
+        o, d = np.array(ray.o).ravel(), np.array(ray.d).ravel()
+        perp = np.cross(d, [0.0, 1.0, 0.0])
+        v["position"] = o + 3.0 * d + 1e-4 * perp / np.linalg.norm(perp)
+    rng = np.random.default_rng(3)
+    W = rng.uniform(0.0, 1.0, (RES, RES, 3)).astype(np.float32)
+    try:
+        _set(params, v, grad=True)
+        img = mi.render(scene, params, spp=1)
+        assert np.all(np.isfinite(np.asarray(img)))
+        dr.backward(dr.sum(img * mi.TensorXf(W), axis=None))
+        rev = {k: np.asarray(dr.grad(params[key]), dtype=float) for k, key in KEYS.items()}
+        base_v = {k: a.copy() for k, a in v.items()}
+        fwd = _forward(scene, params, base_v, "sigma_t", 0)
+    finally:
+        for key in KEYS.values():
+            dr.disable_grad(params[key])
+        _set(params, base)
+    for k, gr in rev.items():
+        assert np.all(np.isfinite(gr)), (case, k, gr)
+    assert np.all(np.isfinite(fwd))
+    assert abs(float(np.sum(fwd * W)) - float(np.ravel(rev["sigma_t"])[0])) <= \
+        1e-4 * float(np.sum(np.abs(fwd) * W)) + 1e-6
+
+
+# ---------------------------------------------------------------------------------------------
+# statistics: airlight's gradient == prbvolpath's (Mitsuba's own) in expectation
+# ---------------------------------------------------------------------------------------------
+PRB_KEYS = ["fog.sigma_t.value.value", "fog.albedo.value.value", "fog.phase_function.g",
+            "lamp.intensity.value"]
+
+
+def _gradient_of_functional(integrator, spp, seed, W, sampler="independent"):
+    scene = mi.load_string(fit.demo_scene_xml(res=RES, spp=spp, integrator=integrator, sampler=sampler))
+    params = mi.traverse(scene)
+    for k in PRB_KEYS:
+        dr.enable_grad(params[k])
+    params.update()
+    img = mi.render(scene, params, spp=spp, seed=seed)
+    dr.backward(dr.sum(img * mi.TensorXf(W), axis=None))
+    # colour parameters are grey: the derivative along (1, 1, 1)
+    return np.array([float(np.sum(np.asarray(dr.grad(params[k])))) for k in PRB_KEYS])
+
+
+def test_image_gradient_matches_prbvolpath_statistically():
+    W = np.random.default_rng(11).uniform(0.5, 1.0, (RES, RES, 3)).astype(np.float32)
+    seeds = range(8)
+    air = np.array([_gradient_of_functional("airlight", 16, 1000 + s, W) for s in seeds[:4]])
+    prb = np.array([_gradient_of_functional("prbvolpath", 128, 2000 + s, W) for s in seeds])
+    m_a, m_p = air.mean(0), prb.mean(0)
+    se = np.sqrt(air.var(0, ddof=1) / len(air) + prb.var(0, ddof=1) / len(prb))
+    z = (m_p - m_a) / se
+    print("airlight", m_a, "prbvolpath", m_p, "z", z, "rel", (m_p - m_a) / np.abs(m_a))
+    # 4 sigma (t with 7-10 degrees of freedom: P(|t| > 4) < 0.5 %), and the noise must be small
+    # enough for the check to mean something (standard error < 5 % of the value)
+    assert np.all(np.abs(z) < 4.0), z
+    assert np.all(se < 0.05 * np.abs(m_a)), se / np.abs(m_a)

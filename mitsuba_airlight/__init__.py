@@ -3,10 +3,17 @@
 ``import mitsuba_airlight`` registers the package's integrators (``airlight``, and the baselines
 ``equiangular``, ``raymarch``, ``floor``) for the active Mitsuba variant when one is set;
 otherwise call :func:`register` after ``mi.set_variant(...)``.
+
+Bad input (a scene the model cannot represent, invalid parameters, impossible settings) raises
+:class:`SceneError`. ``mi.render`` runs the integrator inside Dr.Jit's custom operation, which
+re-raises every exception as a ``RuntimeError`` with the original as its ``__cause__``, and Mitsuba
+calls no code of an integrator before that operation: call :func:`validate` first to get the
+:class:`SceneError` itself (``airlight render`` and ``mitsuba_airlight.render`` unwrap it).
 """
 from __future__ import annotations
 
 from ._env import AirlightEnvironmentError, check_llvm_version  # noqa: F401
+from .errors import SceneError  # noqa: F401
 
 __version__ = "0.1.0"
 
@@ -54,6 +61,20 @@ def register(variant: str | None = None) -> str:
         mi.register_integrator(name, (lambda k: (lambda props: k(props)))(klass))
     _registered.add(variant)
     return variant
+
+
+def validate(scene, integrator=None) -> None:
+    """Check that ``scene`` is one the analytic model represents, with valid parameters, as the
+    first render would (the same checks, the same messages); raise :class:`SceneError` otherwise.
+
+    ``integrator``: the one that will render (default: the scene's). Its ``unsupported`` setting is
+    honoured (``"ignore"`` accepts emitters the model cannot represent); a scene rendered by an
+    integrator of another package is checked as ``airlight`` would see it."""
+    from .scene import SceneModel
+    integrator = scene.integrator() if integrator is None else integrator
+    model = SceneModel(scene, unsupported=getattr(integrator, "unsupported", "error"))
+    for obj in model.media + model.lights:
+        obj.validate()
 
 
 def _auto_register() -> None:

@@ -128,14 +128,13 @@ def _jit_kernels(history) -> tuple[int, int]:
 
 def _render_frame(scene, spp: int, seed: int) -> np.ndarray:
     import mitsuba as mi
-    from .render import SceneError
-    from .scene import SceneError as ModelError
+    from .errors import scene_error_in
     try:
         img = mi.render(scene, spp=int(spp), seed=int(seed))
     except RuntimeError as e:  # mi.render wraps the integrator's exceptions (dr.custom)
-        cause = e.__cause__ or e.__context__
-        if isinstance(cause, (ModelError, SceneError)):
-            raise SceneError(str(cause)) from None
+        cause = scene_error_in(e)
+        if cause is not None:
+            raise cause.with_traceback(None) from None
         raise
     a = np.array(img, dtype=np.float32)
     return a[..., None] if a.ndim == 2 else a
@@ -168,7 +167,7 @@ def animate(scene_path, frames: int, out_dir=None, spp=None, res=None, force: bo
     summary_path = out_dir / "frames.json"
     if write:
         _check_outputs(pngs + [summary_path], force, True)
-    scene, info = load_scene_info(scene_path, integrator=integrator, spp=spp, res=res, **(params or {}))
+    scene, info = load_scene_info(scene_path, integrator=integrator, spp=spp, res=res, params=params)
     spp = info.spp
     tp = mi.traverse(scene)
     spots = spot_names(scene, tp)
@@ -187,13 +186,15 @@ def animate(scene_path, frames: int, out_dir=None, spp=None, res=None, force: bo
         for i in range(frames):
             angle = 360.0 * i / frames
             t0 = time.perf_counter()
-            if i > 0:  # frame 0 is the scene as loaded
-                for k in spots:
-                    M = rotation_about(axis, angle, base[k][:3, 3]) @ base[k]
-                    T = mi.Transform4f(mi.Matrix4f(M.astype(np.float32)))
-                    dr.make_opaque(T)      # never a literal in the kernel
-                    tp[f"{k}.to_world"] = T
-                tp.update()
+            # every frame, the first included (rotation 0: the pose as loaded), takes the same path:
+            # building a Transform4f evaluates its inverse in a kernel of its own, which frame 1
+            # would otherwise compile
+            for k in spots:
+                M = rotation_about(axis, angle, base[k][:3, 3]) @ base[k]
+                T = mi.Transform4f(mi.Matrix4f(M.astype(np.float32)))
+                dr.make_opaque(T)      # never a literal in the kernel
+                tp[f"{k}.to_world"] = T
+            tp.update()
             img = _render_frame(scene, spp, seed)
             dt = time.perf_counter() - t0
             n_k, n_c = _jit_kernels(dr.kernel_history())

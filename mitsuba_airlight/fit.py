@@ -693,9 +693,9 @@ def load_fit_scene(scene_path, integrator=None, spp=DEFAULT_SPP, res=None, param
     if not mi.variant():
         ensure_variant()
     params = dict(params or {})
-    info = prepare_scene_xml(scene_path, integrator=integrator, spp=spp, res=res, **params)
+    info = prepare_scene_xml(scene_path, integrator=integrator, spp=spp, res=res, params=params)
     if integrator is None and info.integrator.get("type") != "airlight":
-        info = prepare_scene_xml(scene_path, integrator="airlight", spp=spp, res=res, **params)
+        info = prepare_scene_xml(scene_path, integrator="airlight", spp=spp, res=res, params=params)
     if deterministic and info.integrator.get("type") == "airlight":
         text = info.xml
         lead = len(text) - len(text.lstrip("\n"))

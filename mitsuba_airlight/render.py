@@ -29,6 +29,8 @@ from typing import Mapping
 
 import numpy as np
 
+from .errors import SceneError, scene_error_in  # noqa: F401  (SceneError: part of this module's API)
+
 MAX_RESOLUTION = 16384
 #: samples (pixels × spp) per pass when the number of passes is automatic (≈ 0.3 s of volpath here)
 MAX_SAMPLES_PER_PASS = 1 << 24
@@ -43,10 +45,6 @@ INTEGRATORS: dict[str, dict] = {
 }
 #: the ground truth of ``compare``: single scattering + direct surface lighting
 REFERENCE = {"type": "volpath", "max_depth": 2}
-
-
-class SceneError(Exception):
-    """A scene cannot be loaded or rendered as asked; ``str(e)`` is a one-line user message."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -183,6 +181,32 @@ def _defaults(root: ET.Element, params: Mapping[str, str]) -> dict[str, str]:
     return d
 
 
+_PARAM_NAME = re.compile(r"[A-Za-z_]\w*$")
+
+
+def _apply_params(path: Path, root: ET.Element, params: Mapping[str, str]) -> None:
+    """Write the scene parameters into the XML as ``<default>`` values (replacing the scene's own
+    default, or added first in the scene) instead of passing them to ``mi.load_string`` as keyword
+    arguments: there a parameter named like one of its own keywords (``parallel``, ``optimize``)
+    would be taken as that keyword. A name no ``$name`` refers to is refused, as Mitsuba would."""
+    text = ET.tostring(root, encoding="unicode")
+    unused = [k for k in params if not re.search(r"\$" + re.escape(k) + r"(?!\w)", text)]
+    bad = [k for k in params if not _PARAM_NAME.match(k)]
+    if bad:
+        raise SceneError(f"invalid scene parameter name '{bad[0]}': expected letters, digits and '_'")
+    if unused and not any(True for _ in root.iter("include")):  # an included file may use them
+        raise SceneError(f"scene '{path}' does not use the parameter(s) "
+                         f"{', '.join('$' + k for k in unused)}")
+    existing = {el.get("name"): el for el in root.iter("default")}
+    for k, v in params.items():
+        if k in existing:
+            existing[k].set("value", str(v))
+        else:  # first in the scene, on the line of <scene>: the file's line numbers are kept
+            el = ET.Element("default", {"name": k, "value": str(v)})
+            el.tail = ""
+            root.insert(0, el)
+
+
 def _resolve(value: str | None, env: Mapping[str, str]):
     if value is None:
         return None
@@ -196,7 +220,7 @@ def _resolve(value: str | None, env: Mapping[str, str]):
 
 
 def _element_spec(el: ET.Element, env) -> dict:
-    spec = {"type": el.get("type")}
+    spec = {"type": re.sub(r"\$(\w+)", lambda m: env.get(m.group(1), m.group(0)), el.get("type") or "")}
     for child in el:
         if child.get("name") and child.get("value") is not None:
             spec[child.get("name")] = _resolve(child.get("value"), env)
@@ -228,9 +252,12 @@ class SceneInfo:
     xml: str = ""
 
 
-def prepare_scene_xml(path, integrator=None, spp=None, res=None, **params) -> SceneInfo:
+def prepare_scene_xml(path, integrator=None, spp=None, res=None, params: Mapping | None = None) -> SceneInfo:
     """Read ``path`` and apply the overrides; returns a :class:`SceneInfo` whose ``xml`` is the text
-    to load (line numbers preserved, so Mitsuba's messages point at the user's file)."""
+    to load (line numbers preserved, so Mitsuba's messages point at the user's file). ``params``:
+    the scene's ``$name`` parameters (a mapping, so that no name collides with these keywords:
+    Mitsuba's own test scenes call their resolution ``res``)."""
+    params = dict(params or {})
     path = Path(path)
     if not path.exists():
         raise SceneError(f"scene file '{path}' not found")
@@ -246,6 +273,7 @@ def prepare_scene_xml(path, integrator=None, spp=None, res=None, **params) -> Sc
     if root.tag != "scene":
         raise SceneError(f"'{path}' is not a Mitsuba scene: its root element is <{root.tag}>, not <scene>")
     env = _defaults(root, params)
+    _apply_params(path, root, params)
 
     # integrator: replace the top-level one(s) in place, or insert one first
     old = [el for el in root if el.tag == "integrator"]
@@ -356,14 +384,14 @@ def _offending_parameter(info: SceneInfo, line: int, message: str) -> str:
     return f" (parameter '{names[0]}' = {found[0][1]})"
 
 
-def load_scene_info(path, integrator=None, spp=None, res=None, **params):
+def load_scene_info(path, integrator=None, spp=None, res=None, params: Mapping | None = None):
     """:func:`load_scene`, also returning the :class:`SceneInfo` (effective spp and resolution
     filled in from the loaded scene)."""
     import mitsuba as mi
 
     if not mi.variant():
         ensure_variant()
-    info = prepare_scene_xml(path, integrator=integrator, spp=spp, res=res, **params)
+    info = prepare_scene_xml(path, integrator=integrator, spp=spp, res=res, params=params)
     return load_prepared(info)
 
 
@@ -376,7 +404,7 @@ def load_prepared(info):
     saved = [fr[i] for i in range(len(fr))]
     fr.prepend(str(info.path.resolve().parent))
     try:
-        scene = mi.load_string(info.xml, **info.params)
+        scene = mi.load_string(info.xml)  # the parameters are in the XML (see _apply_params)
     except Exception as e:  # Mitsuba raises RuntimeError for everything
         raise SceneError(_short_mitsuba_error(e, info)) from None
     finally:
@@ -395,11 +423,11 @@ def load_prepared(info):
     return scene, info
 
 
-def load_scene(path, integrator=None, spp=None, res=None, **params):
+def load_scene(path, integrator=None, spp=None, res=None, params: Mapping | None = None):
     """Load a Mitsuba XML scene, overriding its integrator (a name or a dict), sample count and film
     resolution ``(w, h)`` / ``"WxH"``; ``params`` are the scene's ``$name`` parameters (``<default>``
     overrides). Raises :class:`SceneError` with a one-line message."""
-    return load_scene_info(path, integrator=integrator, spp=spp, res=res, **params)[0]
+    return load_scene_info(path, integrator=integrator, spp=spp, res=res, params=params)[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -459,11 +487,9 @@ def _render_once(scene, spp: int, seed: int) -> np.ndarray:
     try:
         img = mi.render(scene, spp=int(spp), seed=int(seed) & 0xFFFFFFFF)
     except RuntimeError as e:  # mi.render wraps the integrator's SceneError: unwrap it
-        cause = e
-        while cause is not None and cause.__class__.__name__ != "SceneError":
-            cause = cause.__cause__ or cause.__context__
+        cause = scene_error_in(e)
         if cause is not None:
-            raise SceneError(str(cause)) from e
+            raise cause.with_traceback(None) from None
         raise
     a = np.array(img, dtype=np.float32)
     return a[..., None] if a.ndim == 2 else a
@@ -672,7 +698,7 @@ def render_to_file(scene_path, output=None, integrator=None, spp=None, res=None,
 
     exr, png, create = output_paths(scene_path, output)
     _check_outputs((exr, png), force, create)
-    scene, info = load_scene_info(scene_path, integrator=integrator, spp=spp, res=res, **(params or {}))
+    scene, info = load_scene_info(scene_path, integrator=integrator, spp=spp, res=res, params=params)
     if create:
         exr.parent.mkdir(parents=True, exist_ok=True)
     result = render(scene, info.spp, seed=seed, passes=passes, progress=progress,
@@ -759,9 +785,9 @@ def compare(scene_path, spp=None, seconds=None, out_dir=None, force=False, *, re
              "metrics": out_dir / "metrics.json"}
     _check_outputs(files.values(), force, True)
 
-    scene_t, info_t = load_scene_info(scene_path, integrator=test_spec, spp=spp, res=res, **(params or {}))
+    scene_t, info_t = load_scene_info(scene_path, integrator=test_spec, spp=spp, res=res, params=params)
     scene_r, info_r = load_scene_info(scene_path, integrator=ref_spec, spp=info_t.spp, res=info_t.resolution,
-                                      **(params or {}))
+                                      params=params)
     out_dir.mkdir(parents=True, exist_ok=True)
     spp = info_t.spp
     if log:

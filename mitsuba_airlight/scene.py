@@ -21,6 +21,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import angular
+from .errors import SceneError
 
 #: most null-BSDF medium boundaries followed along one camera or shadow ray
 MAX_CROSSINGS = 8
@@ -28,10 +29,6 @@ MAX_CROSSINGS = 8
 SUPPORTED_EMITTERS = ("PointLight", "SpotLight")
 ISOTROPIC = "IsotropicPhaseFunction"
 HG = "HGPhaseFunction"
-
-
-class SceneError(ValueError):
-    """The scene uses something the analytic model cannot represent, or invalid parameters."""
 
 
 def _name(obj) -> str:

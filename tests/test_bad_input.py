@@ -2,9 +2,10 @@
 
 Where Mitsuba itself rejects the input at load time (|g| >= 1, an RGB albedo outside [0, 1]) its
 message is checked; where Mitsuba accepts it, the ``airlight`` integrator must raise
-:class:`mitsuba_airlight.scene.SceneError` naming the plugin and the parameter, at the first render
-(``integrator.render``; ``mi.render`` wraps it in a ``RuntimeError`` whose ``__cause__`` it is) and
-after ``params.update()``. The command line is run as a real subprocess (``python -m mitsuba_airlight``):
+:class:`mitsuba_airlight.SceneError` (the package's one error type) naming the plugin and the parameter,
+from :func:`mitsuba_airlight.validate` and at the first render (``integrator.render``; ``mi.render`` wraps
+it in a ``RuntimeError`` whose ``__cause__`` it is, and calls nothing of the integrator before) and after
+``params.update()``. The command line is run as a real subprocess (``python -m mitsuba_airlight``):
 exit code 2 and one ``airlight: error: ...`` line, no traceback.
 """
 from __future__ import annotations
@@ -24,7 +25,7 @@ ensure_variant("llvm_ad_rgb")
 
 import mitsuba_airlight  # noqa: E402
 from mitsuba_airlight import AirlightEnvironmentError, check_llvm_version  # noqa: E402
-from mitsuba_airlight.scene import SceneError  # noqa: E402
+from mitsuba_airlight import SceneError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 POINT = ROOT / "scenes" / "point_fog.xml"
@@ -86,6 +87,56 @@ def test_mi_render_chains_the_scene_error():
         mi.render(scene)
     cause = ei.value.__cause__ or ei.value.__context__
     assert isinstance(cause, SceneError) and "sigma_t" in str(cause)
+
+
+def test_one_public_error_type():
+    from mitsuba_airlight import errors, render, scene
+    assert scene.SceneError is render.SceneError is errors.SceneError is SceneError
+    assert issubclass(SceneError, ValueError)
+
+
+class _Spy(mitsuba_airlight.integrators.airlight.AirlightIntegrator):
+    """airlight, recording which of its methods mi.render calls and from which Python function."""
+    calls: list = []
+
+    def __getattribute__(self, name):
+        if not name.startswith("__"):
+            import inspect
+            type(self).calls.append((name, inspect.stack()[1].function))
+        return super().__getattribute__(name)
+
+
+def test_mi_render_calls_the_integrator_only_inside_its_custom_op():
+    """Why validation cannot happen inside mi.render before Dr.Jit's custom operation: the first
+    integrator method mi.render calls is ``render``, from ``_RenderOp.eval`` (inside ``dr.custom``,
+    which turns every exception into a RuntimeError). Hence :func:`mitsuba_airlight.validate`."""
+    mi.register_integrator("airlight_spy", lambda props: _Spy(props))
+    scene = mi.load_dict(scene_dict({"type": "homogeneous", "sigma_t": 0.5, "albedo": 1.5},
+                                    integrator={"type": "airlight_spy"}))
+    _Spy.calls.clear()
+    with pytest.raises(RuntimeError) as ei:
+        mi.render(scene)
+    assert _Spy.calls and _Spy.calls[0] == ("render", "eval"), _Spy.calls[:3]
+    assert "custom differentiable operation" in str(ei.value)
+    assert isinstance(ei.value.__cause__, SceneError) and "albedo" in str(ei.value.__cause__)
+
+
+@pytest.mark.parametrize("extra, medium, words", [
+    (None, {"type": "homogeneous", "sigma_t": 0.5, "albedo": 1.5}, ("medium 'fog'", "albedo", "[0, 1]")),
+    ({"shape": {"type": "sphere", "emitter": {"type": "area"}}}, None, ("AreaLight", "not supported")),
+], ids=["albedo_1.5", "area_light"])
+def test_validate_raises_the_scene_error_before_rendering(extra, medium, words):
+    scene = mi.load_dict(scene_dict(medium, extra=extra))
+    with pytest.raises(SceneError) as ei:
+        mitsuba_airlight.validate(scene)
+    assert_names(ei.value, "airlight", *words)
+
+
+def test_validate_accepts_valid_scenes_and_honours_unsupported_ignore():
+    mitsuba_airlight.validate(mi.load_file(str(POINT)))
+    area = {"shape": {"type": "sphere", "emitter": {"type": "area"}}}
+    mitsuba_airlight.validate(mi.load_dict(scene_dict(extra=area, integrator={"type": "airlight",
+                                                                              "unsupported": "ignore"})))
 
 
 def test_rgb_albedo_above_one_rejected_by_mitsuba():

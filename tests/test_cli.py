@@ -210,6 +210,71 @@ def test_scene_parameter_override(tmp_path, capsys):
     np.testing.assert_allclose(outs[1], 0.5 * outs[0], rtol=1e-4, atol=1e-6)
 
 
+#: a scene written as Mitsuba's own test scenes are: its resolution is the parameter ``res`` (which
+#: is also a keyword of ours), the integrator ``$integrator``, plus parameters named like the keywords
+#: of ``mi.load_string`` (``parallel``) and of our loaders (``spp``, ``integrator``, ``params``)
+MITSUBA_STYLE = """<scene version="3.0.0">
+  <default name="res" value="12"/>
+  <default name="spp" value="2"/>
+  <default name="integrator" value="airlight"/>
+  <default name="parallel" value="0.3"/>
+  <default name="params" value="0.8"/>
+  <integrator type="$integrator"/>
+  <sensor type="perspective">
+    <ref id="fog"/>
+    <transform name="to_world"><lookat origin="0,0,-4" target="0,0,0" up="0,1,0"/></transform>
+    <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+    <film type="hdrfilm"><integer name="width" value="$res"/><integer name="height" value="$res"/></film>
+  </sensor>
+  <medium type="homogeneous" id="fog"><float name="sigma_t" value="$parallel"/><float name="albedo" value="$params"/></medium>
+  <emitter type="point"><point name="position" x="0" y="0" z="1"/><rgb name="intensity" value="5"/></emitter>
+</scene>"""
+
+
+@pytest.mark.parametrize("command", ["render", "compare"])
+def test_scene_parameters_never_collide_with_our_keywords(tmp_path, capsys, command):
+    scene = tmp_path / "mts.xml"
+    scene.write_text(MITSUBA_STYLE)
+    out = tmp_path / ("r.exr" if command == "render" else "cmp")
+    rc, text, err = run_cli(capsys, command, scene, "-o", out, "-q", "-D", "res=8", "-D", "spp=3",
+                            "-D", "integrator=airlight", "-D", "parallel=0.6", "-D", "params=0.5",
+                            *(["--seconds", "0.5"] if command == "compare" else []))
+    assert rc == 0, err
+    img, hdr = io.read_exr(out) if command == "render" else io.read_exr(out / "compare.exr", "airlight")
+    assert img.shape[:2] == (8, 8), img.shape
+    if command == "render":
+        assert json.loads(hdr["scene_params"]) == {"res": "8", "spp": "3", "integrator": "airlight",
+                                                   "parallel": "0.6", "params": "0.5"}
+        assert "3 spp" in text
+
+
+def test_scene_parameters_reach_the_scene(tmp_path):
+    """-D values replace the scene's <default>s (sigma_t through a parameter named like a keyword of
+    mi.load_string) and a defaults-only load keeps the file's values."""
+    scene = tmp_path / "mts.xml"
+    scene.write_text(MITSUBA_STYLE)
+    def sigma_t(s):
+        p = mi.traverse(s)
+        return float(np.ravel(p[next(k for k in p.keys() if k.endswith("sigma_t.value.value"))])[0])
+
+    s, info = load_scene_info(scene, params={"parallel": "0.6", "res": "5"})
+    assert abs(sigma_t(s) - 0.6) < 1e-7 and info.resolution == (5, 5) and info.spp == 2
+    s, info = load_scene_info(scene)
+    assert abs(sigma_t(s) - 0.3) < 1e-7 and info.resolution == (12, 12)
+
+
+def test_messages_print_the_resolved_integrator(tmp_path, capsys):
+    scene = tmp_path / "mts.xml"
+    scene.write_text(MITSUBA_STYLE)
+    rc, text, err = run_cli(capsys, "render", scene, "-o", tmp_path / "a.exr", "-q")
+    assert rc == 0, err
+    assert "$" not in text and "2 spp, airlight" in text, text
+    assert io.read_exr(tmp_path / "a.exr")[1]["integrator"] == "airlight"
+    rc, text, err = run_cli(capsys, "render", scene, "-o", tmp_path / "v.exr", "-q", "-D", "integrator=volpath")
+    assert rc == 0, err
+    assert "2 spp, volpath" in text, text
+
+
 # ---------------------------------------------------------------------------------------------
 # load_scene on arbitrary user XML
 # ---------------------------------------------------------------------------------------------

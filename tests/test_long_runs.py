@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import mitsuba as mi
 import numpy as np
 import pytest
 
@@ -111,3 +112,62 @@ def test_animate_errors_are_one_line(tmp_path, capsys, argv, words):
     assert rc == 2 and len(lines) == 1, err
     for w in words:
         assert w in lines[0], lines[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# a light whose ray set is empty, or one ray, in the first frame
+# ---------------------------------------------------------------------------------------------
+def _spot_pose(origin, axis):
+    up = [0.0, 1.0, 0.0] if abs(axis[1]) < 0.9 else [1.0, 0.0, 0.0]
+    return mi.Transform4f(mi.ScalarTransform4f().look_at(origin, np.add(origin, axis).tolist(), up).matrix)
+
+
+def test_a_light_reaching_no_ray_or_one_ray_compiles_nothing_later():
+    """A 2x2 film of pixel-centre rays and one narrow spot posed so that it lights none of them, then
+    exactly one, then all four, then none again: every kernel is compiled in the first frame (the
+    per-light kernel is traced even for an empty or one-ray set). ``degree`` 11 keeps the kernels
+    apart from those of every other test in the process."""
+    import drjit as dr
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "airlight", "degree": 11},
+        "fog": {"type": "homogeneous", "id": "fog", "sigma_t": 0.2, "albedo": 0.8},
+        "sensor": {"type": "perspective", "fov": 40, "medium": {"type": "ref", "id": "fog"},
+                   "film": {"type": "hdrfilm", "width": 2, "height": 2, "rfilter": {"type": "box"}},
+                   "sampler": {"type": "stratified", "sample_count": 1, "jitter": False}},
+        "beam": {"type": "spot", "cutoff_angle": 5.0, "beam_width": 3.0, "intensity": 100.0}})
+    sensor = scene.sensors()[0]
+
+    def pixel_ray(x, y):
+        ray, _ = sensor.sample_ray(0.0, 0.0, mi.Point2f(x, y), mi.Point2f(0.5, 0.5))
+        return np.array(ray.o, dtype=float).ravel(), np.array(ray.d, dtype=float).ravel()
+
+    o, d0 = pixel_ray(0.25, 0.25)
+    _, dc = pixel_ray(0.5, 0.5)
+    q = o + 5.0 * d0                       # a point of pixel (0, 0)'s ray
+    e = (o + 5.0 * dc) - q
+    e -= np.dot(e, d0) * d0
+    e /= np.linalg.norm(e)                 # toward the other rays, across this one
+    poses = {"none": _spot_pose((o - 100.0 * dc).tolist(), (-dc).tolist()),           # behind the camera
+             "one": _spot_pose((q + 0.15 * e).tolist(), (-e).tolist()),              # across ray (0, 0) only
+             "all": _spot_pose((o - 1.0 * dc).tolist(), dc.tolist())}                 # all along the view
+    lit = {"none": 0, "one": 1, "all": 4}
+    params = mi.traverse(scene)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        compiled = []
+        for frame, name in enumerate(["none", "one", "all", "none", "one"]):
+            T = poses[name]
+            dr.make_opaque(T)
+            params["beam.to_world"] = T
+            params.update()
+            img = np.array(mi.render(scene, spp=1), dtype=float)
+            hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+            if frame:
+                compiled += [(frame, name) for k in hist if not k["cache_hit"]]
+            assert np.all(np.isfinite(img))
+            assert int((img.sum(axis=-1) > 0).sum()) == lit[name], (name, img.sum(axis=-1))
+    finally:
+        dr.kernel_history()
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert not compiled, f"kernels compiled after the first frame (frame, pose): {compiled}"

@@ -80,14 +80,14 @@ def load(path, integrator, res=RES, **params):
     defaults = ET.parse(path).getroot()
     w, h = (int(defaults.find(f".//default[@name='{n}']").get("value")) for n in ("res_x", "res_y"))
     size = (max(1, round(res * math.sqrt(w / h))), max(1, round(res * math.sqrt(h / w))))
-    info = prepare_scene_xml(path, integrator=integrator, res=size, **params)
+    info = prepare_scene_xml(path, integrator=integrator, res=size, params=params)
     start = len(info.xml) - len(info.xml.lstrip("\n"))
     root = ET.fromstring(info.xml[start:])
     for film in root.iter("film"):
         for old in film.findall("rfilter"):
             film.remove(old)
         ET.SubElement(film, "rfilter", {"type": "box"})
-    return mi.load_string(info.xml[:start] + ET.tostring(root, encoding="unicode"), **info.params)
+    return mi.load_string(info.xml[:start] + ET.tostring(root, encoding="unicode"))
 
 
 def light_images(scene):

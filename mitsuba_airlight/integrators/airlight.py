@@ -11,6 +11,26 @@ from ..scene import (SceneModel, SceneError, broadcast, medium_coefficients, pha
 from .common import AnalyticBase
 
 
+#: fewest lanes a per-light kernel is traced with: a width-1 input is a scalar in the traced kernel
+#: (loaded once and broadcast), so a light reaching one ray would compile a kernel of its own
+MIN_LANES = 2
+
+
+def _compacted(mask):
+    """(indices of the set lanes of ``mask``, a mask of which of them are real, their number). A light
+    that reaches no ray, or one, is still traced, on :data:`MIN_LANES` lanes whose extra results are
+    discarded: skipping it would leave its kernel untraced until the first frame where it lights two
+    rays, which would then compile mid-animation (a beam turning into view). The extra lanes repeat
+    the real one (or lane 0 when there is none; see segment_radiance)."""
+    idx = dr.compress(mask)
+    n = dr.width(idx)
+    if n >= MIN_LANES:
+        return idx, dr.opaque(mi.Bool, True, n), n  # opaque: the same kernel as the padded case
+    real = idx.numpy().tolist() if n else []
+    pad = (real[:1] or [0]) * (MIN_LANES - n)
+    return mi.UInt32(real + pad), mi.Bool([True] * n + [False] * (MIN_LANES - n)), n
+
+
 class AirlightIntegrator(AnalyticBase):
     r"""
     .. _integrator-airlight:
@@ -115,15 +135,16 @@ class AirlightIntegrator(AnalyticBase):
             mask = active & (t_out > t_in)
             if self.light_cutoff > 0:
                 mask &= self.light_bound(mm, lm, o, d, med, wavelengths) >= self.light_cutoff
-            idx = dr.compress(mask)
-            if dr.width(idx) == 0:
-                continue
+            idx, keep, n_lit = _compacted(mask)
             gather = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
             wl = gather(wavelengths) if dr.size_v(wavelengths) != 0 else wavelengths
-            sub = dual.Medium([gather(x) for x in med.sigma_t], [gather(x) for x in med.sigma_s])
-            L = self.light_radiance(mm, lm, gather(o), gather(d), gather(t_in), gather(t_out), wl,
-                                    mi.Bool(True), sub)
-            dr.scatter_reduce(dr.ReduceOp.Add, total, mi.Spectrum(L), idx)
+            # a light that lights no ray is traced on stand-in lanes (lane 0, outside its reach):
+            # without derivatives, which could be non-finite there even with a zero adjoint
+            with dr.suspend_grad(when=n_lit == 0):
+                sub = dual.Medium([gather(x) for x in med.sigma_t], [gather(x) for x in med.sigma_s])
+                L = mi.Spectrum(self.light_radiance(mm, lm, gather(o), gather(d), gather(t_in),
+                                                    gather(t_out), wl, mi.Bool(True), sub))
+            dr.scatter_reduce(dr.ReduceOp.Add, total, L if n_lit else dr.detach(L), idx, keep)
             dr.eval(total)
         return dr.select(active, total, 0.0)
 

@@ -14,7 +14,7 @@ test: setup
 	$(PY) -m pytest -q tests
 
 bench: setup
-	$(PY) scripts/bench.py
+	$(PY) -m mitsuba_airlight bench
 
 clean:
 	rm -rf $(OUT) .pytest_cache

@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from . import options
 
 #: the default rotation axis direction (scene "up" of the lighthouse scene: +y)
 DEFAULT_AXIS = (0.0, 1.0, 0.0)
@@ -230,64 +231,39 @@ def animate(scene_path, frames: int, out_dir=None, spp=None, res=None, force: bo
 # command line
 # ---------------------------------------------------------------------------------------------
 def _axis(s: str):
-    from .cli import CliError
     try:
         v = tuple(float(x) for x in s.replace(",", " ").split())
     except ValueError:
         v = ()
     if len(v) != 3 or not all(math.isfinite(x) for x in v) or not any(v):
-        raise CliError(f"impossible rotation axis '{s}': expected three numbers X,Y,Z, not all zero")
+        raise options.CliError(f"impossible rotation axis '{s}': expected three numbers X,Y,Z, not all zero")
     return v
 
 
 def cmd_animate(args) -> int:
-    from .cli import CliError, _setup, _integrator, _exposure, _pairs
     if args.frames < 1:
-        raise CliError(f"impossible frame count --frames {args.frames}: must be positive")
-    _setup(args)
+        raise options.CliError(f"impossible frame count --frames {args.frames}: must be positive")
+    options.setup_variant(args)
     log = (lambda *a, **k: None) if args.quiet else print
     animate(args.scene, args.frames, out_dir=args.output, spp=args.spp, res=args.res, force=args.force,
-            integrator=_integrator(args), seed=args.seed, exposure=_exposure(args), axis=_axis(args.axis),
-            params=_pairs(args.define, "scene parameter"), log=log)
+            integrator=options.integrator_from(args), seed=args.seed, exposure=options.exposure_from(args),
+            axis=_axis(args.axis), params=options.scene_params(args), log=log)
     return 0
 
 
 def add_parser(subparsers):
     """Register the ``animate`` subcommand on ``subparsers`` (``argparse`` sub-parsers action)."""
-    import argparse
     s = subparsers.add_parser(
         "animate", help="render N frames of the scene's spot lights turning (lighthouse beam)",
         description="Render N frames of SCENE while every spot light turns about the vertical axis "
                     "through its position by 360/N degrees per frame; write DIR/frame_NNNN.png and "
                     "DIR/frames.json (per-frame time, kernels compiled, memory).")
-    s.add_argument("scene", metavar="SCENE", help="Mitsuba 3 XML scene file")
+    options.add_scene_options(s, seed_help="sampler seed, the same for every frame (default 0)")
     s.add_argument("--frames", type=int, required=True, metavar="N", help="number of frames")
-    s.add_argument("-o", "--output", default=None, metavar="DIR",
-                   help="output directory (default out/SCENE_frames; created if missing)")
-    s.add_argument("--spp", type=int, default=None, help="samples per pixel (default: the scene's)")
-    s.add_argument("--res", default=None, metavar="WxH", help="film resolution (default: the scene's)")
-    s.add_argument("--force", action="store_true", help="overwrite existing frames")
-    s.add_argument("--variant", default=argparse.SUPPRESS, help="Mitsuba variant (default: llvm_ad_rgb)")
-    s.add_argument("--integrator", default=None, metavar="NAME", help="integrator (default: the scene's)")
-    s.add_argument("-I", "--integrator-param", dest="iparam", action="append", metavar="KEY=VALUE",
-                   help="integrator parameter (repeatable)")
-    s.add_argument("-D", "--define", action="append", metavar="NAME=VALUE",
-                   help="scene parameter ($NAME in the XML; repeatable)")
+    options.add_film_options(s)
     s.add_argument("--axis", default="0,1,0", metavar="X,Y,Z", help="rotation axis direction (default 0,1,0)")
-    s.add_argument("--seed", type=int, default=0, help="sampler seed, the same for every frame (default 0)")
-    s.add_argument("--exposure", type=float, default=None, metavar="EV",
-                   help="PNG exposure in stops (default: automatic from frame 0, then fixed)")
-    s.add_argument("-q", "--quiet", action="store_true", help="no per-frame lines")
+    options.add_exposure_option(s, help="PNG exposure in stops (default: automatic from frame 0, then fixed)")
+    options.add_output_options(s, "DIR", "output directory (default out/SCENE_frames; created if missing)",
+                               quiet_help="no per-frame lines")
     s.set_defaults(func=cmd_animate)
     return s
-
-
-def main(argv=None) -> int:
-    """``python -m mitsuba_airlight.animate SCENE --frames N ...`` (also ``scripts/animate.py``):
-    ``airlight animate``."""
-    from . import cli
-    return cli.main(["animate", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from . import options
+
 DEFAULT_SCENES = ("point_fog", "hg_halo", "lighthouse", "street")
 DEFAULT_DEGREES = (2, 4, 6, 8, 12, 16)
 SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
@@ -716,7 +718,12 @@ def _res(s: str):
     return int(s), None
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``airlight bench`` on the CLI's subparsers."""
+    p = subparsers.add_parser("bench", help="speed vs error of airlight and the baselines, frame-time targets",
+                              description=__doc__.split("\n\n")[0],
+                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    options.add_variant_option(p)
     p.add_argument("--scenes", default=",".join(DEFAULT_SCENES),
                    help=f"comma-separated scene names (scenes/NAME.xml) or paths (default: {','.join(DEFAULT_SCENES)})")
     p.add_argument("--res", type=_res, default=None, metavar="W|WxH",
@@ -748,8 +755,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scaling-res", type=_int_list, default=[128, 256, 512, 1024])
     p.add_argument("--scaling-lights", type=_int_list, default=[1, 2, 4, 8, 16, 32, 64])
     p.add_argument("--scaling-degrees", type=_int_list, default=[0, 2, 4, 6, 8, 12, 16, 24, 32])
-    p.add_argument("--seed", type=int, default=0)
+    options.add_seed_option(p, help="sampler seed")
     p.add_argument("--out", default="out/bench", metavar="DIR", help="output directory (default out/bench)")
+    p.set_defaults(func=run_bench)
+    return p
 
 
 def _finish_args(a) -> None:
@@ -768,9 +777,8 @@ def _finish_args(a) -> None:
 
 
 def run_bench(args) -> int:
-    from .render import ensure_variant
-
-    ensure_variant(getattr(args, "variant", None) or "llvm_ad_rgb")
+    """``airlight bench`` with the parsed options ``args``."""
+    options.setup_variant(args)
     _finish_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -796,31 +804,3 @@ def run_bench(args) -> int:
     files = ["bench.csv", "bench.png", "bench.md"] + (["scaling.csv", "scaling.png"] if args.scaling else [])
     print(f"bench: {runtime:.0f} s; outputs: " + ", ".join(str(out / f) for f in files if (out / f).exists()))
     return 0
-
-
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Register ``airlight bench`` on the CLI's subparsers."""
-    s = subparsers.add_parser("bench", help="speed vs error of airlight and the baselines, frame-time targets",
-                              description=__doc__.split("\n\n")[0],
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    s.add_argument("--variant", default=argparse.SUPPRESS, help="Mitsuba variant (default: llvm_ad_rgb)")
-    add_arguments(s)
-    s.set_defaults(func=run_bench)
-    return s
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="airlight bench")
-    sub = p.add_subparsers(dest="command")
-    add_parser(sub)
-    args = p.parse_args(["bench", *(sys.argv[1:] if argv is None else argv)])
-    from .render import SceneError
-    try:
-        return args.func(args)
-    except SceneError as e:
-        print(f"airlight: error: {e}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

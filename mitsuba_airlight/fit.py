@@ -66,6 +66,8 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from . import options
+
 #: the short parameter names: (mi.traverse key suffix, transform)
 PARAMETERS = {
     "sigma_t": ("sigma_t.value.value", "log"),
@@ -109,7 +111,14 @@ def loss_weights(target: np.ndarray, loss: str = "relative", eps: float = REL_EP
 
 
 class FitError(ValueError):
-    """Bad fit input (unknown parameter, resolution mismatch, ...): a one-line user message."""
+    """Bad fit input (unknown parameter, resolution mismatch, ...): a one-line user message.
+
+    ``argument``: the keyword argument of :func:`fit` / :func:`run_fit` at fault where the message
+    is about one (``names``, ``iters``, ``init``, ``truth``), else None; the CLI names its option."""
+
+    def __init__(self, message: str, argument: str | None = None):
+        super().__init__(message)
+        self.argument = argument
 
 
 # ---------------------------------------------------------------------------------------------
@@ -214,9 +223,9 @@ def resolve_params(params, names: Sequence[str], per_channel: bool = False) -> l
         tied = value.size > 1 and not per_channel and bool(np.all(value == value[0]))
         out.append(FitParam(name, key, kind, int(value.size), tied))
     if not out:
-        raise FitError("no parameters to fit (--params is empty)")
+        raise FitError("no parameters to fit", "names")
     if len({p.key for p in out}) != len(out):
-        raise FitError("a parameter is listed twice in --params")
+        raise FitError("a parameter is listed twice", "names")
     return out
 
 
@@ -260,11 +269,11 @@ def _expand(v, n: int) -> np.ndarray:
     return v
 
 
-def _check_range(p: FitParam, v: np.ndarray, what: str) -> None:
+def _check_range(p: FitParam, v: np.ndarray, what: str, argument: str | None = None) -> None:
     ok = {"log": np.all(v > 0), "logit": np.all((v >= 0) & (v <= 1)), "tanh": np.all(np.abs(v) < 1)}[p.kind]
     if not ok:
         rng = {"log": "> 0", "logit": "in [0, 1]", "tanh": "in (-1, 1)"}[p.kind]
-        raise FitError(f"{what} value of '{p.name}' must be {rng}, got {v.tolist()}")
+        raise FitError(f"{what} of '{p.name}' must be {rng}, got {v.tolist()}", argument)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -422,7 +431,7 @@ def fit(scene, target, names: Sequence[str], iters: int = DEFAULT_ITERS, lr: flo
     import mitsuba as mi
 
     if iters < 1:
-        raise FitError(f"--iters must be >= 1, got {iters}")
+        raise FitError(f"the iteration count must be >= 1, got {iters}", "iters")
     if not (lr > 0 and math.isfinite(lr)):
         raise FitError(f"learning rate must be positive, got {lr}")
     if not (0 < decay <= 1):
@@ -451,7 +460,7 @@ def fit(scene, target, names: Sequence[str], iters: int = DEFAULT_ITERS, lr: flo
         v = _lookup(init, p)
         if v is not None:
             v = _expand(v, p.channels)
-            _check_range(p, v, "--init")
+            _check_range(p, v, "start value", "init")
             x = to_latent(p.kind, v)
         else:
             x = to_latent(p.kind, scene_vals[p.name])
@@ -470,7 +479,7 @@ def fit(scene, target, names: Sequence[str], iters: int = DEFAULT_ITERS, lr: flo
         for p in fps:
             t = _lookup(truth, p)
             if t is None:
-                raise FitError(f"--truth has no value for '{p.name}'")
+                raise FitError(f"no true value given for '{p.name}'", "truth")
             truth_vals[p.name] = [float(a) for a in _expand(t, p.channels)]
     elif start == "perturb" and not init:
         truth_vals = {k: [float(a) for a in v] for k, v in scene_vals.items()}
@@ -725,7 +734,7 @@ def run_fit(target_path, scene_path, names, out_dir=None, force=False, integrato
             params=None, log=print, loss="relative") -> FitResult:
     """``airlight fit``: read the target EXR, load the scene at its resolution, fit, write
     ``fit.json``, ``fit.png`` and ``fitted.exr`` into ``out_dir``."""
-    from .io import check_writable, read_exr, write_exr, write_json
+    from .io import OutputExistsError, check_writable, read_exr, write_exr, write_json
     from .render import SceneError
 
     target_path, scene_path = Path(target_path), Path(scene_path)
@@ -735,7 +744,7 @@ def run_fit(target_path, scene_path, names, out_dir=None, force=False, integrato
         raise NotADirectoryError(f"output '{out}' is not a directory")
     for f in files.values():  # fail before the expensive part
         if f.exists() and not force:
-            raise FileExistsError(f"output '{f}' already exists; use --force to overwrite it")
+            raise OutputExistsError(f)
     try:
         target, _ = read_exr(target_path)
     except KeyError as e:
@@ -776,27 +785,30 @@ def run_fit(target_path, scene_path, names, out_dir=None, force=False, integrato
 # ---------------------------------------------------------------------------------------------
 # command line
 # ---------------------------------------------------------------------------------------------
+#: the option of ``airlight fit`` that sets each keyword argument of :func:`run_fit` (FitError.argument)
+OPTION_OF = {"names": "--params", "iters": "--iters", "init": "--init", "truth": "--truth"}
+
+
 def cmd_fit(args) -> int:
-    from .cli import CliError, _setup, _integrator, _pairs
-    _setup(args)
+    options.setup_variant(args)
     names = [n for n in args.params.split(",") if n.strip()]
     if args.spp is not None and args.spp < 1:
-        raise CliError(f"impossible sample count '{args.spp}': must be a positive integer")
+        raise options.CliError(f"impossible sample count '{args.spp}': must be a positive integer")
     try:
         run_fit(args.target, args.scene, names, out_dir=args.output, force=args.force,
-                integrator=_integrator(args), iters=args.iters, lr=args.lr,
+                integrator=options.integrator_from(args), iters=args.iters, lr=args.lr,
                 decay=args.decay, spp=args.spp, seed=args.seed, start=args.start,
                 init=parse_values(args.init), truth=parse_values(args.truth),
                 per_channel=args.per_channel, progress=not args.quiet, loss=args.loss,
-                params=_pairs(args.define, "scene parameter"))
+                params=options.scene_params(args))
     except FitError as e:
-        raise CliError(str(e)) from None
+        option = OPTION_OF.get(e.argument)
+        raise options.CliError(f"{option}: {e}" if option else str(e)) from None
     return 0
 
 
 def add_parser(subparsers):
     """Register the ``fit`` subcommand on ``subparsers`` (an ``argparse`` sub-parsers action)."""
-    import argparse
     s = subparsers.add_parser(
         "fit", help="recover medium parameters from a target image (inverse rendering)",
         description="Optimize the chosen parameters of SCENE (mi.ad.Adam on log sigma_t, logit "
@@ -804,7 +816,8 @@ def add_parser(subparsers):
                     "write DIR/fit.json (recovered values), DIR/fit.png (loss and parameter error "
                     "per iteration) and DIR/fitted.exr.")
     s.add_argument("target", metavar="TARGET.exr", help="target image (its resolution is used)")
-    s.add_argument("scene", metavar="SCENE", help="Mitsuba 3 XML scene file (start values)")
+    options.add_scene_options(
+        s, integrator_help="differentiable integrator (default airlight; e.g. prbvolpath -I max_depth=2)")
     s.add_argument("--params", default="sigma_t,albedo,g", metavar="LIST",
                    help="comma-separated: sigma_t, albedo, g, intensity or full mi.traverse keys "
                         "(default sigma_t,albedo,g)")
@@ -822,27 +835,6 @@ def add_parser(subparsers):
     s.add_argument("--per-channel", action="store_true", help="fit colour parameters per channel even when grey")
     s.add_argument("--loss", choices=tuple(LOSSES), default="relative",
                    help="relative (default): per-pixel relative squared error; l2: sum (I-T)^2 / sum T^2")
-    s.add_argument("-o", "--output", default=None, metavar="DIR",
-                   help="output directory (default out/fit_SCENE; created if missing)")
-    s.add_argument("--force", action="store_true", help="overwrite existing outputs")
-    s.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
-    s.add_argument("--variant", default=argparse.SUPPRESS, help="Mitsuba variant (default: llvm_ad_rgb)")
-    s.add_argument("--integrator", default=None, metavar="NAME",
-                   help="differentiable integrator (default airlight; e.g. prbvolpath -I max_depth=2)")
-    s.add_argument("-I", "--integrator-param", dest="iparam", action="append", metavar="KEY=VALUE",
-                   help="integrator parameter (repeatable)")
-    s.add_argument("-D", "--define", action="append", metavar="NAME=VALUE",
-                   help="scene parameter ($NAME in the XML; repeatable)")
-    s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    options.add_output_options(s, "DIR", "output directory (default out/fit_SCENE; created if missing)")
     s.set_defaults(func=cmd_fit)
     return s
-
-
-def main(argv=None) -> int:
-    """``python -m mitsuba_airlight.fit TARGET SCENE ...`` (also ``scripts/fit.py``): ``airlight fit``."""
-    from . import cli
-    return cli.main(["fit", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

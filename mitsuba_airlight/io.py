@@ -1,8 +1,8 @@
 """Image and metadata output: float EXR, tone-mapped sRGB PNG and JSON, all written atomically.
 
 Every writer
-  * refuses to replace an existing file unless ``force=True`` (:class:`FileExistsError`, whose message
-    suggests ``--force``),
+  * refuses to replace an existing file unless ``force=True`` (:class:`OutputExistsError`, a
+    :class:`FileExistsError`; the CLI adds the ``--force`` hint to its message),
   * raises :class:`OutputDirectoryError` (a :class:`FileNotFoundError`) naming the path when the parent
     directory does not exist, unless ``create_dirs=True`` (used for ``-o DIR`` outputs),
   * writes into a temporary file in the destination directory and moves it into place with
@@ -43,11 +43,22 @@ class OutputDirectoryError(FileNotFoundError):
     """The directory an output file should go into does not exist."""
 
 
+class OutputExistsError(FileExistsError):
+    """An output file exists and replacing it was not asked for (``force=False``)."""
+
+    def __init__(self, path):
+        super().__init__(f"output '{path}' already exists")
+        self.path = Path(path)
+
+    def __reduce__(self):
+        return type(self), (self.path,)
+
+
 # ---------------------------------------------------------------------------------------------
 # atomic writes
 # ---------------------------------------------------------------------------------------------
 def check_writable(path, force: bool = False, create_dirs: bool = False) -> Path:
-    """Validate an output path before any expensive work: raise :class:`FileExistsError` if it exists
+    """Validate an output path before any expensive work: raise :class:`OutputExistsError` if it exists
     and ``force`` is false, :class:`OutputDirectoryError` if its directory is missing (or create the
     directory when ``create_dirs``). Returns the path as a :class:`Path`."""
     path = Path(path)
@@ -62,7 +73,7 @@ def check_writable(path, force: bool = False, create_dirs: bool = False) -> Path
                 f"cannot write '{path}': output directory '{parent}' does not exist (create it first)")
         parent.mkdir(parents=True, exist_ok=True)
     if path.exists() and not force:
-        raise FileExistsError(f"output '{path}' already exists; use --force to overwrite it")
+        raise OutputExistsError(path)
     return path
 
 
@@ -83,11 +94,10 @@ def atomic_path(path, force: bool = False, create_dirs: bool = False, suffix: st
             try:  # no-clobber: link fails if the destination appeared meanwhile
                 os.link(tmp, path)
             except FileExistsError:
-                raise FileExistsError(f"output '{path}' already exists; use --force to overwrite it") from None
+                raise OutputExistsError(path) from None
             except OSError:  # file systems without hard links
                 if path.exists():
-                    raise FileExistsError(
-                        f"output '{path}' already exists; use --force to overwrite it") from None
+                    raise OutputExistsError(path) from None
                 os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -11,7 +11,7 @@ import pytest
 
 import mitsuba as mi  # noqa: E402
 
-from mitsuba_airlight import bench  # noqa: E402
+from mitsuba_airlight import bench, cli  # noqa: E402
 from mitsuba_airlight.render import ensure_variant  # noqa: E402
 
 ensure_variant("llvm_ad_rgb")
@@ -50,7 +50,7 @@ def test_pixel_centre_rays_are_deterministic():
 
 def test_bench_tiny_end_to_end(tmp_path: Path, capsys):
     out = tmp_path / "bench"
-    rc = bench.main(["--scenes", "point_fog,lighthouse", "--res", "12", "--degrees", "2",
+    rc = cli.main(["bench", "--scenes", "point_fog,lighthouse", "--res", "12", "--degrees", "2",
                      "--max-spp", "4", "--max-steps", "4", "--ref-steps", "64", "--repeats", "1",
                      "--check-rays", "5", "--target-res", "16", "--target-rounds", "1",
                      "--target-scenes", "point_fog", "--out", str(out)])
@@ -71,3 +71,21 @@ def test_bench_tiny_end_to_end(tmp_path: Path, capsys):
     assert "Frame-time targets" in md and "point_fog: airlight / floor" in md
     assert "reference.inscatter" in md
     assert "outputs:" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--scenes", "nosuch"], ("scene file", "nosuch.xml", "not found")),
+    (["--scenes", "point_fog", "--out", "FILE"], ("File exists",)),
+])
+def test_bench_errors_are_one_line(tmp_path: Path, capsys, argv, words):
+    """``airlight bench`` goes through cli.main: a user error is one ``airlight: error:`` line, exit 2."""
+    (tmp_path / "FILE").write_text("not a directory")
+    argv = [str(tmp_path / a) if a == "FILE" else a for a in argv]
+    if "--out" not in argv:
+        argv += ["--out", str(tmp_path / "bench")]
+    rc = cli.main(["bench", *argv])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("airlight: error:")]
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err, err
+    for w in words:
+        assert w in lines[0], lines[0]

@@ -67,6 +67,37 @@ def test_help_console_script():
         assert opt in p.stdout
 
 
+SCENE_COMMANDS = {"render": ["s.xml"], "compare": ["s.xml"], "animate": ["s.xml", "--frames", "2"],
+                  "fit": ["t.exr", "s.xml"]}
+
+
+def test_shared_options_are_declared_once(monkeypatch):
+    """Every scene subcommand gets SCENE, --variant, --integrator, -I, -D, --seed from the one
+    options.add_scene_options; bench and info get --variant (and bench --seed) from the same
+    functions; all of them parse the same way."""
+    from mitsuba_airlight import cli, options
+    calls = {}
+    for name in ("add_scene_options", "add_variant_option", "add_seed_option"):
+        def spy(p, *a, _real=getattr(options, name), _name=name, **k):
+            calls.setdefault(_name, []).append(p.prog.split()[-1])
+            return _real(p, *a, **k)
+        monkeypatch.setattr(options, name, spy)
+    parser = cli.build_parser()
+    assert sorted(calls["add_scene_options"]) == sorted(SCENE_COMMANDS)
+    assert sorted(calls["add_variant_option"]) == sorted(["airlight", "info", "bench", *SCENE_COMMANDS])
+    assert sorted(calls["add_seed_option"]) == sorted(["bench", *SCENE_COMMANDS])
+    shared = ["-D", "x=1", "-D", "y=b", "-I", "degree=4", "--integrator", "airlight", "--variant", "scalar_rgb",
+              "--seed", "3"]
+    for command, positional in SCENE_COMMANDS.items():
+        args = parser.parse_args([command, *positional, *shared])
+        assert options.scene_params(args) == {"x": "1", "y": "b"}, command
+        assert options.integrator_from(args) == {"type": "airlight", "degree": 4}, command
+        assert (args.variant, args.seed, args.scene) == ("scalar_rgb", 3, "s.xml"), command
+        assert parser.parse_args([command, *positional]).variant == "llvm_ad_rgb", command
+    args = parser.parse_args(["bench", "--variant", "scalar_rgb", "--seed", "5"])
+    assert (args.variant, args.seed) == ("scalar_rgb", 5)
+
+
 def test_info(capsys):
     rc, out, _ = run_cli(capsys, "info")
     assert rc == 0
@@ -370,8 +401,9 @@ def test_exr_roundtrip_layers_and_mono(tmp_path):
 def test_atomic_write_keeps_old_file_on_failure(tmp_path):
     p = tmp_path / "f.json"
     io.write_json(p, {"v": 1})
-    with pytest.raises(FileExistsError, match="--force"):
+    with pytest.raises(FileExistsError, match="already exists") as e:   # the CLI adds the --force hint
         io.write_json(p, {"v": 2})
+    assert "--force" not in str(e.value)
     with pytest.raises(RuntimeError):
         with io.atomic_path(p, force=True) as tmp:
             Path(tmp).write_text("partial")

@@ -163,7 +163,7 @@ def cli_files(tmp_path_factory):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, str(REPO / "scripts" / "fit.py"), *map(str, args)],
+    return subprocess.run([str(Path(sys.executable).with_name("airlight")), "fit", *map(str, args)],
                           capture_output=True, text=True, cwd=REPO, timeout=600)
 
 
@@ -209,7 +209,7 @@ def test_fit_command_missing_target(cli_files, tmp_path):
 
 
 def test_fit_is_an_airlight_subcommand(cli_files, tmp_path):
-    """``airlight fit`` (``python -m mitsuba_airlight fit``) is the same command as scripts/fit.py."""
+    """``python -m mitsuba_airlight fit`` is the same command as the ``airlight fit`` console script."""
     d, scene, target = cli_files
     r = subprocess.run([sys.executable, "-m", "mitsuba_airlight", "fit", str(target), str(scene),
                         "--iters", "3", "-o", str(tmp_path / "o3"), "-q"],

@@ -15,7 +15,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from mitsuba_airlight import animate, io
+from mitsuba_airlight import animate, cli, io
 from mitsuba_airlight.render import ensure_variant
 
 ensure_variant("llvm_ad_rgb")
@@ -76,11 +76,11 @@ def test_rotation_about_vertical_axis_through_the_light():
 
 
 # ---------------------------------------------------------------------------------------------
-# the command (through animate.main, which the CLI wires in as `airlight animate`)
+# the command (`airlight animate`, through cli.main)
 # ---------------------------------------------------------------------------------------------
 def test_animate_command_writes_frames(tmp_path, capsys):
     out = tmp_path / "f"
-    rc = animate.main([str(SPOT_FLOOR), "--frames", "3", "--res", "8x8", "--spp", "1", "-o", str(out)])
+    rc = cli.main(["animate", str(SPOT_FLOOR), "--frames", "3", "--res", "8x8", "--spp", "1", "-o", str(out)])
     assert rc == 0, capsys.readouterr().err
     assert sorted(p.name for p in out.glob("*.png")) == ["frame_0000.png", "frame_0001.png", "frame_0002.png"]
     text = capsys.readouterr().out
@@ -91,12 +91,12 @@ def test_animate_refuses_existing_frames_without_force(tmp_path, capsys):
     out = tmp_path / "f"
     out.mkdir()
     (out / "frame_0001.png").write_bytes(b"old")
-    rc = animate.main([str(SPOT_FLOOR), "--frames", "2", "--res", "8x8", "--spp", "1", "-o", str(out)])
+    rc = cli.main(["animate", str(SPOT_FLOOR), "--frames", "2", "--res", "8x8", "--spp", "1", "-o", str(out)])
     err = capsys.readouterr().err
     assert rc == 2 and "already exists" in err and "--force" in err, err
     assert (out / "frame_0001.png").read_bytes() == b"old"
     assert not (out / "frame_0000.png").exists()   # nothing rendered before the check
-    rc = animate.main([str(SPOT_FLOOR), "--frames", "2", "--res", "8x8", "--spp", "1", "-o", str(out), "--force"])
+    rc = cli.main(["animate", str(SPOT_FLOOR), "--frames", "2", "--res", "8x8", "--spp", "1", "-o", str(out), "--force"])
     assert rc == 0
 
 
@@ -106,7 +106,7 @@ def test_animate_refuses_existing_frames_without_force(tmp_path, capsys):
     ([str(SPOT_FLOOR), "--frames", "2", "--axis", "0,0,0"], ("rotation axis",)),
 ])
 def test_animate_errors_are_one_line(tmp_path, capsys, argv, words):
-    rc = animate.main([*argv, "-o", str(tmp_path / "f"), "--res", "8x8", "--spp", "1"])
+    rc = cli.main(["animate", *argv, "-o", str(tmp_path / "f"), "--res", "8x8", "--spp", "1"])
     err = capsys.readouterr().err
     lines = [ln for ln in err.splitlines() if ln.startswith("airlight: error:")]
     assert rc == 2 and len(lines) == 1, err

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import drjit as dr
 import numpy as np
@@ -129,10 +130,47 @@ def nodes(K: int):
 INV_FOURPI = 1.0 / (4.0 * np.pi)
 
 
-def hg(mu, g: float):
-    """Henyey–Greenstein, Mitsuba's convention: mu = dot(direction to light, ray direction)."""
-    denom = 1.0 + g * g - 2.0 * g * mu
-    return INV_FOURPI * (1.0 - g * g) / (denom * dr.sqrt(denom))
+class Cosine(NamedTuple):
+    r"""The scattering cosine an angular function receives from the core, with its complements.
+
+    ``mu = dot(direction to light, ray direction)`` (Mitsuba's HG convention), ``one_minus = 1 - mu``
+    and ``one_plus = 1 + mu``, each formed without cancellation: the core has them in closed form from
+    its ray parameter (:meth:`mitsuba_airlight.dual.Geometry.point_v`: with v, ``1 - mu = 2v^2/(1+v^2)``,
+    ``1 + mu = 2/(1+v^2)``), while ``1 - mu`` rounded from a float32 ``mu`` near 1 keeps an absolute
+    error of ~6e-8. Phase functions that are smooth in ``mu`` read ``.mu`` alone; a peaked one (HG
+    with |g| -> 1, see :func:`hg`) needs the complement at its peak. Positional: unpacks as
+    ``mu, one_minus, one_plus``."""
+    mu: object
+    one_minus: object
+    one_plus: object
+
+    @staticmethod
+    def of_mu(mu) -> "Cosine":
+        """The complements by subtraction, for callers that only have ``mu`` (cancels near ±1)."""
+        return Cosine(mu, 1.0 - mu, 1.0 + mu)
+
+
+def hg(cos, g):
+    r"""Henyey–Greenstein, Mitsuba's convention: ``mu = dot(direction to light, ray direction)``.
+
+    ``cos``: a :class:`Cosine` (or a plain ``mu``, whose complements are then formed by subtraction).
+    ``g``: a float or an array (opaque or differentiable). The denominator
+    :math:`1 + g^2 - 2g\mu` is written as a sum of two non-negative terms, :math:`(1-g)^2 + 2g(1-\mu)`
+    for :math:`g \ge 0` and :math:`(1+g)^2 - 2g(1+\mu)` for :math:`g < 0`, and
+    :math:`1 - g^2 = (1-g)(1+g)`: no cancellation at the peak. Formed as :math:`1 + g^2 - 2g\mu` in
+    float32 it lost ~1e-7 absolute against :math:`(1-g)^2`; at the core's nodes (v, w in
+    [1e-6, 1]) that was 1.8e-3 of the value at |g| = 0.99 and 1.4e-1 at 0.999, now <= 3e-7
+    (``tests/test_dual.py::test_hg_at_the_core_nodes_vs_mpmath``)."""
+    c = cos if isinstance(cos, Cosine) else Cosine.of_mu(cos)
+    a, b = 1.0 - g, 1.0 + g
+    if dr.is_array_v(g):
+        two_g = 2.0 * g
+        denom = dr.select(g >= 0.0, dr.fma(two_g, c.one_minus, a * a), dr.fma(-two_g, c.one_plus, b * b))
+    elif g >= 0.0:
+        denom = (2.0 * g) * c.one_minus + a * a
+    else:
+        denom = (-2.0 * g) * c.one_plus + b * b
+    return INV_FOURPI * (a * b) / (denom * dr.sqrt(denom))
 
 
 def spot_falloff(cos_theta, cutoff, beam):

@@ -38,16 +38,23 @@ Isotropic phase and light (:math:`f` constant) need no split at all and are exac
 :math:`L = \sigma_s I/(2\pi h)\,[T_b \Im S(\zeta_b) - T_a \Im S(\zeta_a)]` — 2 complex :math:`E_1`, 1 when
 :math:`t_b = \infty` (:math:`T = 0`).
 
-Anisotropic :math:`f`: on each half :math:`f` is split into the line :math:`\ell` through its values at
-the half's ends (integrated exactly as above) and a smooth residual :math:`(f-\ell)/(1+v^2)` that
+Anisotropic :math:`f`: on each half :math:`f` is split into a line :math:`\ell` through two of its
+values (integrated exactly as above) and a smooth residual :math:`(f-\ell)/(1+v^2)` that
 :mod:`mitsuba_airlight.angular` integrates with an exact exponential product rule on pieces (Gauss
 nodes, :math:`K+1` evaluations of :math:`f` per piece). The residual pieces may be split anywhere
 (cone edges of spot lights, the peak of a strongly forward or backward HG lobe) **without any extra
-Ei evaluation**: only the half ends carry Ei terms. On the far half the residual is integrated in
-:math:`v` up to :math:`v_{top}` (where :math:`e^{-H(v - v_f)}` has fallen by :math:`e^{-12}`, or
-:math:`v = 3 v_f`) and beyond that, in the bounded :math:`w`, with Gauss–Legendre including the factor
-:math:`T(t)`; there :math:`\ell` interpolates :math:`f` at :math:`w_b` so the residual vanishes where
-:math:`e^{H/w}` steps to 0.
+Ei evaluation**: only the half ends carry Ei terms. The line's nodes are the half's ends, but never
+at or across the peak of a narrow HG lobe (a chord there leaves a residual of the opposite sign,
+larger than :math:`f`: float32 cancellation and a poor fit): the far line ends at :math:`v_{top}`, not
+at :math:`w_b`; for :math:`|g| >` :data:`G_SPLIT` the near line starts no lower than the top of a
+forward lobe's breakpoint ladder, the far line ends no higher than the bottom of a backward
+lobe's. On the far half the residual is integrated in :math:`v` up to :math:`v_{top}` (where
+:math:`e^{-H(v - v_f)}` has fallen by :math:`e^{-12}`, or :math:`v = 3 v_f`) and beyond that, in the
+bounded :math:`w`, with Gauss–Legendre including the factor :math:`T(t)`; there the residual's value at
+:math:`w_b` is integrated exactly and the Gauss rule sees only the difference, which vanishes where
+:math:`e^{H/w}` steps to 0. The angular function receives the cosine as an
+:class:`angular.Cosine`, with :math:`1 \mp \mu` in closed form in v or w (no cancellation at the
+peaks :math:`\mu \to \pm 1`).
 
 Hazards handled (each has a named test): :math:`H \to 0` and :math:`\sigma_t = 0` (:math:`\zeta` is
 clamped to :math:`|\zeta| \ge 10^{-30}`, where :math:`\Im S = -\arg(v+i)` is exact to float rounding);
@@ -85,7 +92,9 @@ SHORT = 1e-3
 #: _short_fix: there the closed form's endpoint terms cancel, relative error about eps / ratio.
 #: Measured on random segments ahead of, behind and across the light (float32, isotropic): closed
 #: form 5e-3 at ratios 1e-3..3e-3, 6e-5 at 3e-3..3e-2, <= 3e-5 above; the rule <= 6e-6 below 3e-2
-#: (float64: closed form 1e-3 below 1e-8, the rule <= 3e-10; HG g = 0.99 across the forward peak 4e-5)
+#: (float64: closed form 1e-3 below 1e-8, the rule <= 3e-10; HG g = 0.99 across the forward peak 4e-5,
+#: but 1.7e-4 on a segment along the lobe's flank, whatever the degree: the rule is not split at the
+#: peak's breakpoints; README, degree table)
 ALIGNED = 3e-2
 #: ... but only while the optical depth across the segment, sigma_t [(t + r)(t_b) - (t + r)(t_a)],
 #: is below ALIGNED_DEPTH: beyond it T(t_b) / T(t_a) < e^{-1}, so the closed form does not cancel,
@@ -189,30 +198,38 @@ class Geometry:
         return F(dr.select(dt <= 0, self.h64 / (r - dt), (r + dt) / self.h64))
 
     def point_v(self, v):
-        """(t, x, wl, mu) at parameter v: wl = unit direction light -> x, mu = dot(to light, d)."""
+        """(t, x, wl, cos) at parameter v: wl = unit direction light -> x, cos the
+        :class:`angular.Cosine` of mu = dot(to light, d) = -s, s = (v^2-1)/(v^2+1), with
+        1 - mu = 2v^2/(1+v^2) and 1 + mu = 2/(1+v^2) in closed form (no cancellation at v -> 0,
+        the forward peak mu -> 1, nor at v -> inf)."""
         inv = 1.0 / v
         u = 0.5 * (v - inv)
-        c = 2.0 * v / (1.0 + v * v)          # 1/sqrt(1+u^2)
-        s = (v * v - 1.0) / (v * v + 1.0)    # u/sqrt(1+u^2)
-        return self._point(u, c, s)
+        vv = v * v
+        q = 2.0 / (1.0 + vv)
+        c = v * q                            # 1/sqrt(1+u^2) = 2v/(1+v^2)
+        s = (vv - 1.0) / (vv + 1.0)          # u/sqrt(1+u^2)
+        return self._point(u, c, s, vv * q, q)
 
     def point_w(self, w):
+        """As :meth:`point_v` at w = -1/v: s = (1-w^2)/(1+w^2), 1 - mu = 2/(1+w^2) and
+        1 + mu = 2w^2/(1+w^2) (no cancellation at w -> 0, the backward peak mu -> -1)."""
         u = 0.5 * (w - 1.0 / w)
-        c = -2.0 * w / (1.0 + w * w)
-        s = (1.0 - w * w) / (1.0 + w * w)
-        return self._point(u, c, s)
+        ww = w * w
+        q = 2.0 / (1.0 + ww)
+        c = -w * q
+        s = (1.0 - ww) / (1.0 + ww)
+        return self._point(u, c, s, q, ww * q)
 
     def point_far_end(self):
         """The point at t = +inf: direction from the light is d, mu = -1."""
         F = type(self.h)
-        return self._point(F(1e30), F(0.0), F(1.0))
+        return self._point(F(1e30), F(0.0), F(1.0), F(2.0), F(0.0))
 
-    def _point(self, u, c, s):
+    def _point(self, u, c, s, one_minus_mu, one_plus_mu):
         t = self.t_h + self.h * u
         x = self.o + t * self.d
         wl = s * self.d - c * self.n
-        mu = -s
-        return t, x, wl, mu
+        return t, x, wl, angular.Cosine(-s, one_minus_mu, one_plus_mu)
 
 
 def _ends(geo, t_a, t_b):
@@ -318,7 +335,7 @@ def inscatter_isotropic(o, d, t_a, t_b, p, medium: Medium, intensity: Sequence):
         k = ss * I
         out.append(T_b * (s_b * k) - T_a * (s_a * k))
     return _short_fix(out, geo, t_a64, t_b64, medium,
-                      lambda wl, mu: [I / (4 * math.pi) for I in intensity])
+                      lambda wl, cos: [I / (4 * math.pi) for I in intensity])
 
 
 def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: int = None,
@@ -326,8 +343,10 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
               peak_g: Optional[float] = None):
     """Single scattering for an arbitrary angular function ``f = phase * intensity``.
 
-    ``angular_fn(wl, mu)`` returns a list of Float per channel: the phase function value for
-    the cosine ``mu`` (Mitsuba's HG convention: dot(direction to light, d)) times the light's
+    ``angular_fn(wl, cos)`` returns a list of Float per channel: the phase function value for
+    the cosine ``cos.mu`` (Mitsuba's HG convention: dot(direction to light, d); ``cos`` is an
+    :class:`angular.Cosine`, which also carries ``1 - mu`` and ``1 + mu`` formed without
+    cancellation, for phase functions peaked at mu = ±1 such as :func:`angular.hg`) times the light's
     radiant intensity toward ``wl`` (unit direction light -> scattering point). It depends on
     directions only (homogeneous medium, point-like light), which keeps far points (t -> inf)
     free of overflow. ``breakpoints(geo)`` may return a
@@ -359,15 +378,37 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
     w_f = -1.0 / v_f
     w_b = dr.select(dr.isfinite(v_b), -1.0 / v_b, 0.0)
 
-    # --- f at the half ends, for the lines l ---
-    f_a = angular_fn(*geo.point_v(v_a)[2:])
+    # --- residual breakpoints at the peak of a narrow HG lobe (in v, per half) ---
+    peak_near, peak_far = [], []
+    g_py = None if peak_g is None else float(dr.detach(peak_g)[0] if dr.is_array_v(peak_g) else peak_g)
+    if g_py is not None and abs(g_py) > G_SPLIT:
+        # the lobe's angular width in v (or w); a forward lobe peaks at v -> 0 (near half), a
+        # backward one at w -> 0 (far half, v -> inf). The Python value only chooses how many
+        # breakpoints; their positions come from the array (no kernel recompile when g changes).
+        g_abs = dr.abs(F(dr.detach(peak_g))) if dr.is_array_v(peak_g) else F(abs(g_py))
+        width = (1.0 - g_abs) / (1.0 + g_abs)
+        w_py = (1.0 - abs(g_py)) / (1.0 + abs(g_py))
+        ladder = [k for k in (1.0, 4.0, 16.0, 64.0) if k == 1.0 or k * w_py < 1.0]
+        for k in ladder:
+            if g_py > 0:
+                peak_near.append(k * width + 0.0 * geo.h)
+            else:
+                peak_far.append(1.0 / (k * width) + 0.0 * geo.h)
+
+    # --- f at the half ends (the near line's first node: see below), for the lines l ---
+    # near line l(v) = r0 + r1 v through (v_l, f_l), (v_n, f_n): v_l = v_a, except that for a
+    # forward HG lobe (peaking at v -> 0) v_l is the top of its breakpoint ladder where v_a lies
+    # below it. A line through f_a at the peak would leave a residual of the opposite sign as large
+    # as f_a (the far line avoids the backward peak likewise): float32 line terms and residual then
+    # cancelled to 2e-3 of the result (g = 0.99, a light 5e-5 of its distance beside the ray, H ~ 2e-3).
+    v_l = dr.clip(peak_near[-1], v_a, v_n) if peak_near else v_a
+    f_l = angular_fn(*geo.point_v(v_l)[2:])
     f_n = angular_fn(*geo.point_v(v_n)[2:])
     f_f = angular_fn(*geo.point_v(v_f)[2:])
     f_b_fin = angular_fn(*geo.point_v(dr.select(dr.isfinite(v_b), v_b, 1.0))[2:])
     f_b_inf = angular_fn(*geo.point_far_end()[2:])
     f_b = [dr.select(dr.isfinite(v_b), x, y) for x, y in zip(f_b_fin, f_b_inf)]
 
-    # near line l(v) = r0 + r1 v through (v_a, f_a), (v_n, f_n)
     # On a half shorter than line_min the line terms would be differences of nearly equal E1 values
     # (relative error ~ eps (|ln H| + 1.5) |df/f| / length^2): there the residual rule carries all
     # of f, exactly integrating e^{-Hv} and fitting f/(1+v^2), which is smooth on such a piece.
@@ -384,20 +425,26 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
         line_min = dr.maximum(LINE_MIN, dr.sqrt(k_line * (dr.maximum(-dr.log(H_min), 0.0) + LINE_LN0)))
     else:
         line_min = LINE_MIN
-    dvn = v_n - v_a
+    dvn = v_n - v_l
     ok_n = dvn > line_min
-    r1 = [dr.select(ok_n, (fn - fa) / dr.select(ok_n, dvn, 1.0), 0.0) for fa, fn in zip(f_a, f_n)]
-    r0 = [dr.select(ok_n, fa - s * v_a, 0.0) for fa, s in zip(f_a, r1)]
+    r1 = [dr.select(ok_n, (fn - fl) / dr.select(ok_n, dvn, 1.0), 0.0) for fl, fn in zip(f_l, f_n)]
+    r0 = [dr.select(ok_n, fl - s * v_l, 0.0) for fl, s in zip(f_l, r1)]
     # The far half's residual is integrated exactly (in v) on [v_f, v_top] and by Gauss in w
     # beyond; v_top is where e^{-H_min (v - v_f)} has fallen by e^{-X_RANGE} (or v = V_CAP).
     v_top = dr.minimum(dr.minimum(v_b, v_f + X_RANGE / H_min), V_CAP * v_f)
     w_T = -1.0 / v_top
-    f_T = angular_fn(*geo.point_v(v_top)[2:])
-    # far line l(w) = s0 + s1 w through (w_f, f_f), (w_T, f_T): not through w_b, where a
-    # backward HG lobe peaks (a line through the peak would leave a huge, badly fitted residual)
-    dwf = w_T - w_f
+    # far line l(w) = s0 + s1 w through (w_f, f_f), (w_m, f_m), w_m = -1/v_m: v_m = v_top, not v_b,
+    # where a backward HG lobe peaks (a line through the peak would leave a huge, badly fitted
+    # residual), and for a backward lobe (|g| > G_SPLIT) not beyond the bottom of its breakpoint
+    # ladder either: a chord in w across its rising flank (f ~ |w|^-3) left a residual of the
+    # opposite sign, larger than f, that the degree-6 rule fitted to 1e-3 (g = -0.9, a light behind
+    # the camera, H ~ 4: 7.5e-4 in float64 as well; now 7e-6). No far line where v_f lies above it.
+    v_m = dr.clip(peak_far[-1], v_f, v_top) if peak_far else v_top
+    w_m = -1.0 / v_m
+    f_m = angular_fn(*geo.point_v(v_m)[2:])
+    dwf = w_m - w_f
     ok_f = dwf > line_min
-    s1 = [dr.select(ok_f, (ft - ff) / dr.select(ok_f, dwf, 1.0), 0.0) for ff, ft in zip(f_f, f_T)]
+    s1 = [dr.select(ok_f, (fm - ff) / dr.select(ok_f, dwf, 1.0), 0.0) for ff, fm in zip(f_f, f_m)]
     s0 = [dr.select(ok_f, ff - s * w_f, 0.0) for ff, s in zip(f_f, s1)]
     R_b = [(fb - (a + b * w_b)) / (1.0 + w_b * w_b) for fb, a, b in zip(f_b, s0, s1)]
 
@@ -410,22 +457,7 @@ def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: in
             ok = dr.isfinite(tb_)
             bps.append(dr.select(ok, geo.v(dr.select(ok, tb_, geo.t_h64)), -1.0))
     bps_edges = list(bps)             # the kinks of f itself (spot edges), for _short_fix
-    bps_near, bps_far = list(bps), list(bps)
-    g_py = None if peak_g is None else float(dr.detach(peak_g)[0] if dr.is_array_v(peak_g) else peak_g)
-    if g_py is not None and abs(g_py) > G_SPLIT:
-        # the lobe's angular width in v (or w); a forward lobe peaks at v -> 0 (near half), a
-        # backward one at w -> 0 (far half, v -> inf). The Python value only chooses how many
-        # breakpoints; their positions come from the array (no kernel recompile when g changes).
-        g_abs = dr.abs(F(dr.detach(peak_g))) if dr.is_array_v(peak_g) else F(abs(g_py))
-        width = (1.0 - g_abs) / (1.0 + g_abs)
-        w_py = (1.0 - abs(g_py)) / (1.0 + abs(g_py))
-        ladder = [k for k in (1.0, 4.0, 16.0, 64.0) if k == 1.0 or k * w_py < 1.0]
-        for k in ladder:
-            if g_py > 0:
-                bps_near.append(k * width + 0.0 * geo.h)
-            else:
-                bps_far.append(1.0 / (k * width) + 0.0 * geo.h)
-    bps_near, bps_far = _sort(bps_near), _sort(bps_far)
+    bps_near, bps_far = _sort(bps + peak_near), _sort(bps + peak_far)
 
     # every term is scaled by 1/h before its T factor (see inscatter_isotropic: no float32 underflow
     # of T x (something ~ h) for lights on the ray line)
@@ -490,8 +522,8 @@ def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.
         acc = [F(0.0) for _ in range(nc)]
         for j, tj in enumerate(tau):
             v = dr.fma(delta, tj, c)
-            t, xpos, wl, mu = geo.point_v(v)
-            fv = angular_fn(wl, mu)
+            t, xpos, wl, cos = geo.point_v(v)
+            fv = angular_fn(wl, cos)
             inv = 1.0 / (1.0 + v * v)
             for ch in range(nc):
                 acc[ch] = dr.fma(W[j], (fv[ch] - line(v, ch)) * inv, acc[ch])
@@ -519,9 +551,9 @@ def _residual_w(geo, sigma_t, H, angular_fn, K, w_lo, w_hi, bps, line, R_b, T_b,
         c = 0.5 * (hi + lo)
         for tj, wj in zip(tau, wts):
             w = dr.minimum(dr.fma(delta, float(tj), c), -1e-30)
-            t, xpos, wl, mu = geo.point_w(w)
+            t, xpos, wl, cos = geo.point_w(w)
             T = dr.exp(-sigma_t * (t + geo.r(t)))
-            fv = angular_fn(wl, mu)
+            fv = angular_fn(wl, cos)
             inv = 1.0 / (1.0 + w * w)
             for ch in range(nc):
                 R = (fv[ch] - line(w, ch)) * inv
@@ -654,7 +686,8 @@ def _short_fix(out, geo, t_a, t_b, medium, angular_fn, bps=None):
             s_ = (v - iv) / den                                  # u/sqrt(1+u^2) = (v^2-1)/(v^2+1)
             c_ = 2.0 / den                                       # 1/sqrt(1+u^2) = 2v/(1+v^2)
             wl = s_ * geo.d - c_ * geo.n                         # direction light -> x(t)
-            fv = angular_fn(wl, -s_)
+            # mu = -s_; 1 - mu = 2v^2/(1+v^2) = c_ v, 1 + mu = 2/(1+v^2) = c_/v (as Geometry.point_v)
+            fv = angular_fn(wl, angular.Cosine(-s_, c_ * v, c_ * iv))
             # dt/r^2 = (2/h) dv/(1+v^2), 1/(1+v^2) = c_/(2v); half-width width/2
             weight = float(wj) * (width / h) * (0.5 * c_ * iv)
             hx = h * x                                           # (t + r) - (t_a + r_a)
@@ -735,8 +768,8 @@ def evaluate_numpy(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g: float = 0.
 
         G = dr.opaque(F, float(g))  # an opaque g: one kernel for every g (the split is Python-level)
 
-        def fn(wl, mu):
-            val = angular.hg(mu, G) * I
+        def fn(wl, cos):
+            val = angular.hg(cos, G) * I
             if spot is not None:
                 val = val * angular.spot_falloff(dr.dot(wl, AX), cut, bm)
             return [val]

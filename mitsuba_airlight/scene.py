@@ -258,16 +258,19 @@ class LightModel:
 
 
 def phase_fn(phase, d, wavelengths, active=True):
-    """``(to_light, mu) -> value`` of a phase function for light arriving from ``to_light`` and
-    leaving toward ``-d`` (``mu = dot(to_light, d)``). HG and isotropic in closed form with the
-    plugin's own (differentiable) parameter; any other phase function through its ``eval_pdf``."""
+    """``(to_light, cos) -> value`` of a phase function for light arriving from ``to_light`` and
+    leaving toward ``-d`` (``cos``: the core's :class:`angular.Cosine` of ``mu = dot(to_light, d)``,
+    with ``1 - mu`` and ``1 + mu`` formed without cancellation). HG (through ``cos``'s complements:
+    accurate at the peak of a narrow lobe) and isotropic in closed form with the plugin's own
+    (differentiable) parameter; any other phase function through its ``eval_pdf`` (of the
+    directions)."""
     name = phase.class_name()
     if name == ISOTROPIC:
-        return lambda to_light, mu: mi.Float(angular.INV_FOURPI)
+        return lambda to_light, cos: mi.Float(angular.INV_FOURPI)
     if name == HG:
         g = broadcast(mi.Float(mi.traverse(phase)["g"]), dr.width(d))
-        return lambda to_light, mu: angular.hg(mu, g)
-    return lambda to_light, mu: phase_value(phase, d, d + to_light, to_light, wavelengths, active)
+        return lambda to_light, cos: angular.hg(cos, g)
+    return lambda to_light, cos: phase_value(phase, d, d + to_light, to_light, wavelengths, active)
 
 
 def _value_range(a) -> str:

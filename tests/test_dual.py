@@ -32,10 +32,11 @@ def run_case(c, double=False, rounded=False, **kw):
 
 
 def ref_f32(c):
-    """The reference at the float32-rounded inputs."""
+    """The reference at the float32-rounded inputs (the HG g included: the kernel sees it in float32)."""
     args = reference.case_arguments(c)
     for k in ("o", "d", "light_pos", "intensity", "sigma_t", "sigma_s"):
         args[k] = f32(args[k])
+    args["phase"] = float(f32(args["phase"]))
     if args["spot"] is not None:
         args["spot"] = dict(args["spot"], axis=f32(args["spot"]["axis"]))
     return reference.inscatter(**args)
@@ -78,7 +79,7 @@ def test_golden_isotropic_float64_is_exact():
 
 @pytest.mark.parametrize("c", HG, ids=[f"g{c['g']}_st{c['sigma_t']:.2g}" for c in HG])
 def test_golden_hg_float32(c):
-    bound = 1e-3 if abs(c["g"]) <= 0.9 else 1e-2
+    bound = 2e-4 if abs(c["g"]) <= 0.9 else 1e-3
     assert rel(run_case(c), ref_f32(c)) <= bound
 
 
@@ -134,9 +135,9 @@ def test_random_rays_hg(g, sigma_t):
     o, d, p, tb = random_rays(n, seed=int(1000 * g + 10 * sigma_t) % 2**31)
     got = dual.evaluate_numpy(o, d, 0.0, tb, p, sigma_t, 0.7 * sigma_t, 3.0, g=g)
     ref = np.array([reference.inscatter(o[i], d[i], 0.0, tb[i], p, 3.0, f32(sigma_t), f32(0.7 * sigma_t),
-                                        phase=g) for i in range(n)])
+                                        phase=float(f32(g))) for i in range(n)])
     err = np.abs(got - ref) / ref
-    bound = 1e-4 if g == 0 else (1e-3 if abs(g) <= 0.9 else 1e-2)
+    bound = 1e-4 if g == 0 else (2e-4 if abs(g) <= 0.9 else 1e-3)
     assert np.all(np.isfinite(got)) and np.all(got >= 0)
     assert err.max() <= bound, (err.max(), np.argmax(err))
 
@@ -258,6 +259,46 @@ def test_hg_near_one_finite(g):
     assert rel(got, ref) < 5e-2
 
 
+def peak_rays(n, seed):
+    """Rays passing 3e-5 .. 1e-2 of its distance (0.3 .. 30) beside the light, so that a long part
+    of them looks at the light along the ray (the forward HG peak, mu -> 1, before the light) or
+    away from it (the backward peak, mu -> -1, past it); finite (ending past the light) or not,
+    vacuum to sigma_t = 3."""
+    rng = np.random.default_rng(seed)
+    o = f32(rng.uniform(-2, 2, (n, 3)))
+    d = rng.normal(size=(n, 3))
+    d = f32(d / np.linalg.norm(d, axis=1, keepdims=True))
+    dist = np.exp(rng.uniform(np.log(0.3), np.log(30), n))
+    off = np.exp(rng.uniform(np.log(3e-5), np.log(1e-2), n)) * dist
+    e = rng.normal(size=(n, 3))
+    e -= (e * d).sum(1, keepdims=True) * d
+    p = f32(o + dist[:, None] * d + off[:, None] * e / np.linalg.norm(e, axis=1, keepdims=True))
+    tb = np.where(rng.uniform(size=n) < 0.5, np.inf, dist * rng.uniform(1.01, 4, n))
+    st = f32(np.where(rng.uniform(size=n) < 0.2, 0.0, np.exp(rng.uniform(np.log(3e-3), np.log(3.0), n))))
+    return o, d, p, tb, st, f32(np.maximum(st, 0.05) * 0.8)
+
+
+@pytest.mark.parametrize("g", [0.99, -0.99])
+def test_hg_near_the_peak_float32(g):
+    """HG |g| = 0.99 on rays through the lobe's peak (float32 against the reference at the float32 g),
+    within the |g| <= 0.99 bound, and with a median error at float32 rounding level.
+
+    Issue 12.8, before: max 2.5e-3 / 1.1e-3 (g = 0.99 / -0.99), median 2.1e-4 / 4.1e-4. Two float32
+    cancellations: 1 + g^2 - 2 g mu, which is (1 - g)^2 = 1e-4 at the peak and lost ~1e-7 absolute
+    (angular.hg now gets 1 -/+ mu in closed form, angular.Cosine), and, for the forward lobe, the near
+    line through f at the segment start, i.e. at the peak (dual.inscatter: its line terms and the
+    residual cancelled; the line now starts at the top of the peak's breakpoint ladder). After:
+    max 2.8e-6 / 1.7e-5, median 4.5e-7 / 5.6e-7."""
+    o, d, p, tb, st, ss = peak_rays(400, seed=3)
+    got = dual.evaluate_numpy(o, d, 0.0, tb, p, st, ss, 1.0, g=g)
+    ref = np.array([reference.inscatter(o[i], d[i], 0.0, tb[i], p[i], 1.0, st[i], ss[i], phase=float(f32(g)))
+                    for i in range(len(o))])
+    err = np.abs(got - ref) / ref
+    assert np.all(np.isfinite(got)) and np.all(got > 0)
+    assert err.max() <= 1e-3, (err.max(), int(np.argmax(err)))
+    assert np.median(err) <= 1e-5, np.median(err)
+
+
 def test_zero_length_segment_is_zero():
     assert one([0.3, 0.0, 1.0], 1.0, t_a=0.5, t_b=0.5) == 0.0
 
@@ -293,6 +334,36 @@ def test_scaled_sph_bessel_vs_mpmath(K):
                 assert abs(gv - ref) <= 2e-6 * ref, (K, k, x, gv, ref)
 
 
+@pytest.mark.parametrize("g", [0.9, 0.99, 0.999, -0.99, -0.999])
+def test_hg_at_the_core_nodes_vs_mpmath(g):
+    """angular.hg in float32 at the cosines the core forms (Geometry.point_v / point_w: 1 -/+ mu in
+    closed form), v in [1e-6, 1] and w in [-1, -1e-6] (the forward and the backward peak), against
+    mpmath at the same float32 v, w and g: relative error <= 1e-6 (measured 3e-7). From mu alone
+    (the complements by subtraction, angular.Cosine.of_mu) it is 1.6e-1 at |g| = 0.999, 1.7e-3 at
+    0.99 (checked here too); the formula before issue 12.8, 1 + g^2 - 2 g mu, was 1.4e-1, 1.8e-3."""
+    from drjit.llvm.ad import Float, Array3f
+    n = 80
+    x = f32(np.geomspace(1e-6, 1.0, n))
+    geo = dual.Geometry.of(Array3f(0.0, 0.0, 0.0), Array3f(0.0, 0.0, 1.0), Array3f(1.0, 0.0, 0.0))
+    G = Float(float(f32(g)))
+    gm = mp.mpf(float(f32(g)))
+    mp.mp.dps = 40
+    err, err_old = 0.0, 0.0
+    for far in (False, True):
+        cos = (geo.point_w(Float(-x)) if far else geo.point_v(Float(x)))[3]
+        got = np.asarray(angular.hg(cos, G).numpy(), dtype=float)
+        old = np.asarray(angular.hg(cos.mu, G).numpy(), dtype=float)
+        for xi, a, b in zip(x, got, old):
+            xx = mp.mpf(float(xi)) ** 2
+            mu = (xx - 1) / (1 + xx) if far else (1 - xx) / (1 + xx)   # -s of point_w / point_v
+            ref = (1 - gm * gm) / (4 * mp.pi) / (1 + gm * gm - 2 * gm * mu) ** 1.5
+            err = max(err, float(abs(a - ref) / ref))
+            err_old = max(err_old, float(abs(b - ref) / ref))
+    assert err <= 1e-6, err
+    if abs(g) == 0.999:
+        assert err_old > 1e-1, err_old
+
+
 @pytest.mark.parametrize("K", [2, 5, 8])
 def test_product_rule_exact_for_polynomials(K):
     """int_{-1}^{1} e^{-x tau} P(tau) dtau = e^{x} sum_j W_j(x) P(tau_j) for deg P <= K, any x."""
@@ -314,7 +385,7 @@ def test_grey_and_chromatic_paths_agree():
     from drjit.llvm.ad import Float, Array3f
     o, d, p = Array3f(0, 0, 0), Array3f(0, 0, 1), Array3f(0.3, 0.1, 2.0)
     st, ss = Float(0.4), Float(0.3)
-    fn = lambda wl, mu: [angular.hg(mu, 0.5) * 2.0] * 3  # noqa: E731
+    fn = lambda wl, cos: [angular.hg(cos, 0.5) * 2.0] * 3  # noqa: E731
     grey = dual.inscatter(o, d, Float(0), Float(math.inf), p, dual.Medium([st], [ss] * 3), fn, peak_g=0.5)
     chrom = dual.inscatter(o, d, Float(0), Float(math.inf), p, dual.Medium([st] * 3, [ss] * 3), fn, peak_g=0.5)
     for a, b in zip(grey, chrom):
@@ -646,7 +717,7 @@ def test_narrow_segments_are_differentiable():
         med = dual.Medium([st], [0.8 * st])
         o, d = Array3f64([0.0] * n, [0.0] * n, [0.0] * n), Array3f64([0.0] * n, [0.0] * n, [1.0] * n)
         ta, tb = Float64([r[1] for r in rays]), Float64([r[2] for r in rays])
-        L = dual.inscatter(o, d, ta, tb, P, med, lambda wl, mu: [angular.hg(mu, g) * 10.0], peak_g=g or None)[0]
+        L = dual.inscatter(o, d, ta, tb, P, med, lambda wl, cos: [angular.hg(cos, g) * 10.0], peak_g=g or None)[0]
         dr.backward(dr.sum(L))
         grads = [dr.grad(st).numpy()] + [dr.grad(P)[i].numpy() for i in range(3)]
 

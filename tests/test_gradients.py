@@ -51,7 +51,7 @@ def core_gradients(rays, g, isotropic_path=False):
     if isotropic_path:
         L = dual.inscatter_isotropic(O, D, ta, tb, P, med, [I])[0]
     else:
-        L = dual.inscatter(O, D, ta, tb, P, med, lambda wl, mu: [angular.hg(mu, G) * I],
+        L = dual.inscatter(O, D, ta, tb, P, med, lambda wl, cos: [angular.hg(cos, G) * I],
                            peak_g=G if g != 0 else None)[0]
     dr.backward(dr.sum(L))
     grads = {"sigma_t": dr.grad(st).numpy(), "sigma_s": dr.grad(ss).numpy(), "I": dr.grad(I).numpy(),

@@ -14,12 +14,12 @@ Properties
   camera, on the ray, at the camera; rays of length 0 … inf; coordinates up to 1e5);
 * a ray of length 0 gives exactly 0;
 * agreement with the float64 reference (:mod:`mitsuba_airlight.reference`, at the float32-rounded
-  inputs) within the documented bounds: isotropic 1e-4, HG ``|g| <= 0.9`` 1e-3, ``|g| <= 0.99`` 1e-2
-  (no bound beyond: finiteness only), spot 1e-3 (or the HG bound, if larger). Exclusions (see
-  :func:`excluded`): the reference is not a normal float32 (below 1.18e-38, above 3.4e38 or infinite:
-  the light lies on the closed segment and the integral diverges), or the light is within the core's
-  documented floor of the segment (h < 2 × ``H_EPS`` × distance with ``t_a <= t_h <= t_b``: the core
-  then returns a large finite value by design);
+  inputs, the HG ``g`` included) within the documented bounds: isotropic 1e-4, HG ``|g| <= 0.9``
+  2e-4, ``|g| <= 0.99`` 1e-3 (no bound beyond: finiteness only), spot 1e-3 (or the HG bound, if
+  larger). Exclusions (see :func:`excluded`): the reference is not a normal float32 (below 1.18e-38,
+  above 3.4e38 or infinite: the light lies on the closed segment and the integral diverges), or the
+  light is within the core's documented floor of the segment (h < 2 × ``H_EPS`` × distance with
+  ``t_a <= t_h <= t_b``: the core then returns a large finite value by design);
 * with σ_s held fixed, radiance never increases when σ_t grows (up to the documented relative accuracy);
 * symmetric configurations give the same result: mirroring the whole configuration in a coordinate
   plane, permuting the coordinate axes (both exact in floating point), and mirroring the light across
@@ -199,9 +199,9 @@ def hg_bound(g):
     if g == 0:
         return 1e-4
     if g <= 0.9:
-        return 1e-3
+        return 2e-4
     if g <= 0.99:
-        return 1e-2
+        return 1e-3
     return None
 
 
@@ -249,7 +249,9 @@ def test_core_isotropic_float32(cases):
 def test_core_hg_float32(g, cases):
     if g == 0.0:
         g = 0.25
-    check_batch(cases, run_core(cases, g=g), g=g, bound=hg_bound(g))
+    bound = hg_bound(g)
+    g = float(f32(g))   # the g the float32 kernel sees (the reference gets the same)
+    check_batch(cases, run_core(cases, g=g), g=g, bound=bound)
 
 
 CONES = [(20.0, 12.0), (9.0, 6.0), (45.0, 45.0), (80.0, 30.0)]
@@ -259,6 +261,7 @@ CONES = [(20.0, 12.0), (9.0, 6.0), (45.0, 45.0), (80.0, 30.0)]
 @given(st.sampled_from(CONES), st.sampled_from([0.0, 0.6, -0.5, 0.9]), batch(spot=True))
 def test_core_spot_float32(cone, g, cases):
     b = max(1e-3, hg_bound(g))
+    g = float(f32(g))
     check_batch(cases, run_core(cases, g=g, cone=cone), g=g, cone=cone, bound=b)
 
 

@@ -178,8 +178,8 @@ class AirlightIntegrator(AnalyticBase):
             rho = phase_fn(mm.phase, d, wavelengths, active)
             intensity = lm.intensity_fn(wavelengths, active, width=n)
 
-            def angular_fn(wl, mu):
-                return spectrum_channels(intensity(wl) * rho(-wl, mu))
+            def angular_fn(wl, cos):
+                return spectrum_channels(intensity(wl) * rho(-wl, cos))
 
             ch = dual.inscatter(o, d, t_a, t_b, p, med, angular_fn, degree=self.degree,
                                 reduced=self.reduced,

@@ -8,12 +8,12 @@ Bad input (a scene the model cannot represent, invalid parameters, impossible se
 :class:`SceneError`. ``mi.render`` runs the integrator inside Dr.Jit's custom operation, which
 re-raises every exception as a ``RuntimeError`` with the original as its ``__cause__``, and Mitsuba
 calls no code of an integrator before that operation: call :func:`validate` first to get the
-:class:`SceneError` itself (``airlight render`` and ``mitsuba_airlight.render`` unwrap it).
+:class:`SceneError` itself (``airlight render`` and ``mitsuba_airlight.tools.render`` unwrap it).
 """
 from __future__ import annotations
 
-from ._env import AirlightEnvironmentError, check_llvm_version  # noqa: F401
-from .errors import SceneError  # noqa: F401
+from mitsuba_airlight._env import AirlightEnvironmentError, check_llvm_version  # noqa: F401
+from mitsuba_airlight.errors import SceneError  # noqa: F401
 
 __version__ = "0.1.0"
 
@@ -36,7 +36,7 @@ def register(variant: str | None = None) -> str:
     """
     import importlib
     import mitsuba as mi
-    from ._env import check_variant
+    from mitsuba_airlight._env import check_variant
 
     if variant is not None and variant != mi.variant():
         check_variant(variant)  # refuse before switching the global variant
@@ -70,7 +70,7 @@ def validate(scene, integrator=None) -> None:
     ``integrator``: the one that will render (default: the scene's). Its ``unsupported`` setting is
     honoured (``"ignore"`` accepts emitters the model cannot represent); a scene rendered by an
     integrator of another package is checked as ``airlight`` would see it."""
-    from .scene import SceneModel
+    from mitsuba_airlight.model.scene import SceneModel
     integrator = scene.integrator() if integrator is None else integrator
     model = SceneModel(scene, unsupported=getattr(integrator, "unsupported", "error"))
     for obj in model.media + model.lights:

@@ -1,3 +1,3 @@
-from .cli import main
+from mitsuba_airlight.tools.cli import main
 
 raise SystemExit(main())

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Benchmark of mitsuba_airlight.special (not a test): throughput and accuracy of e1_scaled & co.
+"""Benchmark of mitsuba_airlight.core.special (not a test): throughput and accuracy of e1_scaled & co.
 
 For each case, ~16M points are sampled over the domain (complex: |z| log-uniform in [1e-8, 1e5],
 arg z uniform in [0, pi/2] with 1/16 of the points on each axis; real: x log-uniform in
@@ -32,7 +32,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import drjit as dr  # noqa: E402
 from drjit.llvm.ad import Complex2f, Complex2f64, Float, Float64  # noqa: E402
 
-from mitsuba_airlight import special as sp  # noqa: E402
+from mitsuba_airlight.core import special as sp  # noqa: E402
 
 
 def sample(n, order, rng):
@@ -135,7 +135,7 @@ def main():
         keep = args.cases.split(",")
         cases = [c for c in cases if c[0] in keep]
 
-    print(f"# mitsuba_airlight.special benchmark: N = {args.n:,} points per case, {args.order} order, "
+    print(f"# mitsuba_airlight.core.special benchmark: N = {args.n:,} points per case, {args.order} order, "
           f"Dr.Jit {dr.__version__} LLVM backend, {cores} threads, load average "
           f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}\n")
     print("| function | input | domain | max rel err | median rel err | first call [ms] "

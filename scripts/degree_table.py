@@ -20,7 +20,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from mitsuba_airlight import dual, reference  # noqa: E402
+from mitsuba_airlight.core import dual  # noqa: E402
+from mitsuba_airlight import reference
 
 f32 = lambda x: np.asarray(x, dtype=np.float32).astype(float)  # noqa: E731
 

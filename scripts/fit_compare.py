@@ -6,7 +6,7 @@ iteration): the same fit of sigma_t, albedo and g, the same start, target, loss 
     python scripts/fit_compare.py [-o out/fit_compare] [--iters 300] [--prb-spp 4,16,64] [--force]
 
 The target is rendered once by ``volpath`` (max_depth 2) at ``--target-spp`` (default 4096) on the
-fit scene of :func:`mitsuba_airlight.fit.demo_scene_xml` (32x32: fog in a box seen from just
+fit scene of :func:`mitsuba_airlight.tools.fit.demo_scene_xml` (32x32: fog in a box seen from just
 outside it, since prbvolpath does not support a camera inside a medium; a point light; a floor).
 Each method's wall time excludes its first (compiling) iteration, reported separately as
 "warm-up". "Time to 1 %" is when the largest relative parameter error first drops to 1 %
@@ -49,10 +49,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     import mitsuba as mi
-    from mitsuba_airlight.render import ensure_variant
+    from mitsuba_airlight.tools.render import ensure_variant
     ensure_variant("llvm_ad_rgb")
-    from mitsuba_airlight import fit
-    from mitsuba_airlight.io import check_writable, write_bytes, write_json
+    from mitsuba_airlight.tools import fit
+    from mitsuba_airlight.tools.io import check_writable, write_bytes, write_json
 
     out = Path(args.output)
     files = {k: out / f"fit_compare.{k}" for k in ("md", "json", "png")}
@@ -109,7 +109,7 @@ def main(argv=None) -> int:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from mitsuba_airlight.io import atomic_path
+    from mitsuba_airlight.tools.io import atomic_path
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for integ, spp, res in results:
         ax.semilogy(res.times, np.maximum(res.error_history(), 1e-6), label=f"{integ} ({spp} spp/it)",

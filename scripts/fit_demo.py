@@ -3,7 +3,7 @@
 
     python scripts/fit_demo.py [-o out/fit_demo] [--iters 150] [--target-spp 4096] [--force]
 
-1. writes the fit scene (:func:`mitsuba_airlight.fit.demo_scene_xml`: HG fog in a box, a point light,
+1. writes the fit scene (:func:`mitsuba_airlight.tools.fit.demo_scene_xml`: HG fog in a box, a point light,
    a floor; sigma_t 0.35, albedo 0.75, g 0.3) to ``DIR/scene.xml``;
 2. ``airlight render DIR/scene.xml --integrator volpath --spp N -o DIR/target.exr`` (the target:
    Monte Carlo ground truth, noise in the target only);
@@ -29,8 +29,8 @@ def main(argv=None) -> int:
     ap.add_argument("--force", action="store_true")
     args = ap.parse_args(argv)
 
-    from mitsuba_airlight import cli, fit
-    from mitsuba_airlight.io import check_writable, write_bytes
+    from mitsuba_airlight.tools import cli, fit
+    from mitsuba_airlight.tools.io import check_writable, write_bytes
 
     out = Path(args.output)
     scene = out / "scene.xml"

@@ -176,7 +176,7 @@ def main(argv=None):
     ap.add_argument("-v", "--verbose", action="store_true", help="print the worst ray of every class")
     ap.add_argument("-q", "--quiet", action="store_true")
     args = ap.parse_args(argv)
-    from mitsuba_airlight.render import ensure_variant
+    from mitsuba_airlight.tools.render import ensure_variant
     ensure_variant("llvm_ad_rgb")
     return run(args)
 

@@ -63,9 +63,9 @@ def main(argv=None) -> int:
 
     import drjit as dr
     import mitsuba as mi
-    from mitsuba_airlight.render import ensure_variant, load_scene
+    from mitsuba_airlight.tools.render import ensure_variant, load_scene
     ensure_variant("llvm_ad_rgb")
-    from mitsuba_airlight.io import atomic_path, check_writable, write_exr, write_json
+    from mitsuba_airlight.tools.io import atomic_path, check_writable, write_exr, write_json
 
     out = Path(args.output)
     files = {"png": out / "d_image_d_sigma_t.png", "exr": out / "d_image_d_sigma_t.exr",

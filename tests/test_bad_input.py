@@ -19,7 +19,7 @@ import pytest
 
 import mitsuba as mi
 
-from mitsuba_airlight.render import ensure_variant
+from mitsuba_airlight.tools.render import ensure_variant
 
 ensure_variant("llvm_ad_rgb")
 
@@ -90,7 +90,9 @@ def test_mi_render_chains_the_scene_error():
 
 
 def test_one_public_error_type():
-    from mitsuba_airlight import errors, render, scene
+    from mitsuba_airlight import errors
+    from mitsuba_airlight.tools import render
+    from mitsuba_airlight.model import scene
     assert scene.SceneError is render.SceneError is errors.SceneError is SceneError
     assert issubclass(SceneError, ValueError)
 

@@ -20,7 +20,7 @@ import drjit as dr  # noqa: E402
 mi.set_variant("llvm_ad_rgb")
 import mitsuba_airlight  # noqa: E402
 from mitsuba_airlight import reference as ref  # noqa: E402
-from mitsuba_airlight.scene import SceneError  # noqa: E402
+from mitsuba_airlight.model.scene import SceneError  # noqa: E402
 
 mitsuba_airlight.register("llvm_ad_rgb")
 

@@ -11,8 +11,8 @@ import pytest
 
 import mitsuba as mi  # noqa: E402
 
-from mitsuba_airlight import bench, cli  # noqa: E402
-from mitsuba_airlight.render import ensure_variant  # noqa: E402
+from mitsuba_airlight.tools import bench, cli  # noqa: E402
+from mitsuba_airlight.tools.render import ensure_variant  # noqa: E402
 
 ensure_variant("llvm_ad_rgb")
 

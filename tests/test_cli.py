@@ -16,9 +16,9 @@ import pytest
 
 import mitsuba as mi
 
-from mitsuba_airlight import io, metrics
-from mitsuba_airlight.cli import main
-from mitsuba_airlight.render import SceneError, ensure_variant, load_scene_info, parse_resolution
+from mitsuba_airlight.tools import io, metrics
+from mitsuba_airlight.tools.cli import main
+from mitsuba_airlight.tools.render import SceneError, ensure_variant, load_scene_info, parse_resolution
 
 # sets the variant, then registers this package's plugins (a warning, not an error, if one of them is
 # half-written: these tests need only Mitsuba's own integrators)
@@ -75,7 +75,7 @@ def test_shared_options_are_declared_once(monkeypatch):
     """Every scene subcommand gets SCENE, --variant, --integrator, -I, -D, --seed from the one
     options.add_scene_options; bench and info get --variant (and bench --seed) from the same
     functions; all of them parse the same way."""
-    from mitsuba_airlight import cli, options
+    from mitsuba_airlight.tools import cli, options
     calls = {}
     for name in ("add_scene_options", "add_variant_option", "add_seed_option"):
         def spy(p, *a, _real=getattr(options, name), _name=name, **k):

@@ -1,4 +1,4 @@
-"""The analytic core (mitsuba_airlight.dual / angular) against the independent float64 reference.
+"""The analytic core (mitsuba_airlight.core.dual / angular) against the independent float64 reference.
 
 float32 results are compared with the reference evaluated at the float32-rounded inputs the kernel
 actually sees (positions, directions, coefficients): rounding the *inputs* alone moves L by up to
@@ -11,7 +11,8 @@ import mpmath as mp
 import numpy as np
 import pytest
 
-from mitsuba_airlight import angular, dual, reference
+from mitsuba_airlight.core import angular, dual
+from mitsuba_airlight import reference
 
 import golden
 

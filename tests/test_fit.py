@@ -1,6 +1,6 @@
-"""Inverse rendering (``airlight fit``, mitsuba_airlight/fit.py): recover sigma_t, albedo and HG g.
+"""Inverse rendering (``airlight fit``, mitsuba_airlight/tools/fit.py): recover sigma_t, albedo and HG g.
 
-The scene is :func:`mitsuba_airlight.fit.demo_scene_xml` at 32x32: fog in a box seen from just
+The scene is :func:`mitsuba_airlight.tools.fit.demo_scene_xml` at 32x32: fog in a box seen from just
 outside, a point light inside, a diffuse floor. The fit renders 4 stratum centres per pixel
 (deterministic), starts from the scene's values perturbed in latent space (sigma_t x 1.49,
 albedo 0.75 -> 0.62, g 0.3 -> -0.19) and runs Adam on log sigma_t, logit albedo, atanh g.
@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import mitsuba_airlight
-from mitsuba_airlight import fit
-from mitsuba_airlight.io import write_exr
+from mitsuba_airlight.tools import fit
+from mitsuba_airlight.tools.io import write_exr
 
 mi.set_variant("llvm_ad_rgb")
 mitsuba_airlight.register()

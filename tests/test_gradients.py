@@ -21,7 +21,9 @@ import numpy as np
 import pytest
 
 import mitsuba_airlight
-from mitsuba_airlight import angular, dual, fit, reference
+from mitsuba_airlight.core import angular, dual
+from mitsuba_airlight.tools import fit
+from mitsuba_airlight import reference
 
 mi.set_variant("llvm_ad_rgb")
 mitsuba_airlight.register()

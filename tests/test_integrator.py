@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import mitsuba_airlight
-from mitsuba_airlight.render import render
+from mitsuba_airlight.tools.render import render
 
 import golden
 

@@ -1,7 +1,7 @@
 """Long runs: the lighthouse beam turning (``airlight animate``) compiles its kernels on the first frame
 only, and the process memory stays flat.
 
-``mitsuba_airlight.animate`` rotates every spot light of the scene about the vertical axis through its
+``mitsuba_airlight.tools.animate`` rotates every spot light of the scene about the vertical axis through its
 position (``mi.traverse`` + ``params.update()`` on ``to_world``, opaque values) and records, per frame,
 Dr.Jit's kernel history: ``cache_hit`` false means the kernel was not in the in-memory cache (compiled,
 or at best reloaded from the disk cache): a changed parameter baked into the kernel as a literal would
@@ -15,8 +15,8 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from mitsuba_airlight import animate, cli, io
-from mitsuba_airlight.render import ensure_variant
+from mitsuba_airlight.tools import animate, cli, io
+from mitsuba_airlight.tools.render import ensure_variant
 
 ensure_variant("llvm_ad_rgb")
 

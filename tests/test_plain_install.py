@@ -42,7 +42,7 @@ RUNNER = textwrap.dedent("""
             importlib.import_module(n)
         print("imported", len(names))
         sys.exit(0)
-    from mitsuba_airlight.cli import main
+    from mitsuba_airlight.tools.cli import main
     sys.exit(main(sys.argv[2:]))
 """)
 
@@ -54,7 +54,7 @@ def run_plain(*argv, cwd=ROOT, timeout=600):
 
 def test_the_blocker_blocks():
     assert TEST_EXTRA and "pytest" in TEST_EXTRA
-    p = subprocess.run([sys.executable, "-c", RUNNER.replace("from mitsuba_airlight.cli import main",
+    p = subprocess.run([sys.executable, "-c", RUNNER.replace("from mitsuba_airlight.tools.cli import main",
                                                              "import " + TEST_EXTRA[0]),
                         ",".join(TEST_EXTRA), "x"], capture_output=True, text=True, timeout=60)
     assert p.returncode != 0 and "not in a plain install" in p.stderr

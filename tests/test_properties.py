@@ -37,7 +37,8 @@ import pytest
 from hypothesis import HealthCheck, Phase, given, note, settings
 from hypothesis import strategies as st
 
-from mitsuba_airlight import angular, dual, reference
+from mitsuba_airlight.core import angular, dual
+from mitsuba_airlight import reference
 
 FLT_MAX = float(np.finfo(np.float32).max)
 FLT_MIN = float(np.finfo(np.float32).tiny)   # smallest normal float32, 1.18e-38
@@ -332,7 +333,7 @@ def _scene(kind):
     """One scene per kind (its parameters are changed through mi.traverse with opaque values, so the
     traced kernels are reused): 'point_iso', 'point_hg', 'spot_hg' (cone 20/12 deg)."""
     import mitsuba as mi
-    from mitsuba_airlight.render import ensure_variant
+    from mitsuba_airlight.tools.render import ensure_variant
     ensure_variant("llvm_ad_rgb")
     if kind in _SCENES:
         return _SCENES[kind]

@@ -46,7 +46,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from mitsuba_airlight.render import ensure_variant, prepare_scene_xml, render
+from mitsuba_airlight.tools.render import ensure_variant, prepare_scene_xml, render
 
 ensure_variant("llvm_ad_rgb")  # sets the variant and registers the package's plugins
 

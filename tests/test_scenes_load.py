@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mitsuba_airlight.render import ensure_variant, load_scene_info, render
+from mitsuba_airlight.tools.render import ensure_variant, load_scene_info, render
 
 ensure_variant("llvm_ad_rgb")  # sets the variant and registers the package's plugins
 

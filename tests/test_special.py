@@ -1,4 +1,4 @@
-"""Accuracy, AD and API tests of mitsuba_airlight.special (E1, e^z E1, Ei) against mpmath.
+"""Accuracy, AD and API tests of mitsuba_airlight.core.special (E1, e^z E1, Ei) against mpmath.
 
 The reference values are computed once per module with mpmath at 30 digits on inputs that are
 exactly representable in float32, so the same references serve the float32 and float64 checks.
@@ -19,7 +19,7 @@ import drjit.llvm as dl                                   # noqa: E402
 import drjit.llvm.ad as da                                # noqa: E402
 from drjit.llvm.ad import Complex2f, Complex2f64, Float, Float64  # noqa: E402
 
-from mitsuba_airlight import special as sp                # noqa: E402
+from mitsuba_airlight.core import special as sp  # noqa: E402
 
 mp.mp.dps = 30
 TOL = {  # (max, median) relative error of the complex value

@@ -5,10 +5,10 @@ import math
 import drjit as dr
 import mitsuba as mi
 
-from .. import dual
-from ..scene import (SceneModel, SceneError, broadcast, medium_coefficients, phase_fn, spectrum_channels,
+from mitsuba_airlight.core import dual
+from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, phase_fn, spectrum_channels,
                      spectrum_from_channels)
-from .common import AnalyticBase
+from mitsuba_airlight.integrators.common import AnalyticBase
 
 
 #: fewest lanes a per-light kernel is traced with: a width-1 input is a scalar in the traced kernel

@@ -12,7 +12,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from ..scene import SceneModel, SceneError, broadcast, medium_coefficients, transmittance, _is_null_bsdf
+from mitsuba_airlight.model.scene import SceneModel, SceneError, broadcast, medium_coefficients, transmittance, _is_null_bsdf
 
 
 class AnalyticBase(mi.SamplingIntegrator):

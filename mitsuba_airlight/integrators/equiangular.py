@@ -10,8 +10,8 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from ..scene import SceneError, medium_coefficients, phase_value
-from .common import AnalyticBase
+from mitsuba_airlight.model.scene import SceneError, medium_coefficients, phase_value
+from mitsuba_airlight.integrators.common import AnalyticBase
 
 #: the light's distance to the ray is clamped to this fraction of its distance to the ray origin (and
 #: to :data:`H_ABS` absolutely) *for the angles only*: the sampling density (and the Gauss rule's change

@@ -4,7 +4,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from ..scene import SceneError
+from mitsuba_airlight.model.scene import SceneError
 
 
 class FloorIntegrator(mi.SamplingIntegrator):

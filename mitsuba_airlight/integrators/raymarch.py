@@ -7,10 +7,10 @@ import math
 import drjit as dr
 import mitsuba as mi
 
-from ..angular import gauss_legendre
-from ..scene import SceneError, medium_coefficients
-from .common import AnalyticBase
-from .equiangular import equiangular_frame, scatter_term
+from mitsuba_airlight.core.angular import gauss_legendre
+from mitsuba_airlight.model.scene import SceneError, medium_coefficients
+from mitsuba_airlight.integrators.common import AnalyticBase
+from mitsuba_airlight.integrators.equiangular import equiangular_frame, scatter_term
 
 #: an infinite segment is marched (rule "midpoint") up to where e^{-σt t} falls below this
 TRUNCATION = 1e-4

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import options
+from mitsuba_airlight.tools import options
 
 DEFAULT_SCENES = ("point_fog", "hg_halo", "lighthouse", "street")
 DEFAULT_DEGREES = (2, 4, 6, 8, 12, 16)
@@ -163,7 +163,7 @@ def _pow4(lo: int, hi: int) -> list[int]:
 
 
 def _load(name_or_path: str, res, integrator="floor"):
-    from .render import load_scene
+    from mitsuba_airlight.tools.render import load_scene
 
     p = Path(name_or_path)
     if not p.suffix:
@@ -175,7 +175,7 @@ def scene_res(name: str, width: int, height: int | None):
     """(w, h): ``height`` given -> as is; else the scene's aspect ratio at ``width``."""
     if height is not None:
         return width, height
-    from .render import load_scene_info
+    from mitsuba_airlight.tools.render import load_scene_info
 
     p = Path(name)
     if not p.suffix:
@@ -196,7 +196,7 @@ def check_reference(batch: RayBatch, ref_img: np.ndarray, others: dict, n_rays: 
     """Compare the reference (and ``others``: name -> image) with float64 reference.inscatter on
     ``n_rays`` pixel-centre rays. Returns a dict of relative RMSE / max relative error per image."""
     import mitsuba as mi
-    from . import reference
+    from mitsuba_airlight import reference
 
     p = mi.traverse(batch.scene)
     keys = list(p.keys())

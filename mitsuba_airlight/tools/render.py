@@ -29,7 +29,7 @@ from typing import Mapping
 
 import numpy as np
 
-from .errors import SceneError, scene_error_in  # noqa: F401  (SceneError: part of this module's API)
+from mitsuba_airlight.errors import SceneError, scene_error_in  # noqa: F401  (SceneError: part of this module's API)
 
 MAX_RESOLUTION = 16384
 #: samples (pixels × spp) per pass when the number of passes is automatic (≈ 0.3 s of volpath here)
@@ -481,7 +481,9 @@ class RenderResult:
         return 0.0
 
 
-def _render_once(scene, spp: int, seed: int) -> np.ndarray:
+def render_image(scene, spp: int, seed: int) -> np.ndarray:
+    """One ``mi.render`` as an (H, W, C) float32 array; the SceneError of an invalid scene is raised
+    as itself (``mi.render`` wraps it in a RuntimeError, see :mod:`mitsuba_airlight.errors`)."""
     import mitsuba as mi
 
     try:
@@ -550,9 +552,9 @@ def render(scene, spp: int | None = None, seed: int = 0, passes: int | None = No
         if not seconds > 0:
             raise SceneError(f"impossible time budget {seconds} s: must be positive")
         t0 = time.perf_counter()
-        _render_once(scene, 1, _pass_seed(seed, 0xFFFF))
+        render_image(scene, 1, _pass_seed(seed, 0xFFFF))
         t1 = time.perf_counter()
-        _render_once(scene, 1, _pass_seed(seed, 0xFFFE))
+        render_image(scene, 1, _pass_seed(seed, 0xFFFE))
         t_spp = max(time.perf_counter() - t1, 1e-6)
         warm = time.perf_counter() - t0
         n_min = max(min_passes, 4)
@@ -566,7 +568,7 @@ def render(scene, spp: int | None = None, seed: int = 0, passes: int | None = No
         imgs, times, t_start = _Welford(), [], time.perf_counter()
         while True:
             ts = time.perf_counter()
-            imgs.append(_render_once(scene, spp_pp, _pass_seed(seed, len(imgs))))
+            imgs.append(render_image(scene, spp_pp, _pass_seed(seed, len(imgs))))
             times.append(time.perf_counter() - ts)
             el = time.perf_counter() - t_start
             bar.update(len(imgs), el / seconds)
@@ -588,7 +590,7 @@ def render(scene, spp: int | None = None, seed: int = 0, passes: int | None = No
         imgs, times = _Welford(), []
         for k in range(passes):
             ts = time.perf_counter()
-            imgs.append(_render_once(scene, spp_pp, _pass_seed(seed, k)))
+            imgs.append(render_image(scene, spp_pp, _pass_seed(seed, k)))
             times.append(time.perf_counter() - ts)
             bar.update(k + 1)
     n = len(imgs)
@@ -608,12 +610,12 @@ def time_render(scene, spp: int | None = None, seed: int = 0, repeats: int = 3,
     if spp is None:
         spp = int(scene.sensors()[0].sampler().sample_count())
     t0 = time.perf_counter()
-    img = _render_once(scene, spp, seed)
+    img = render_image(scene, spp, seed)
     first = time.perf_counter() - t0
     times = []
     for _ in range(max(1, int(repeats))):
         ts = time.perf_counter()
-        img = _render_once(scene, spp, seed)
+        img = render_image(scene, spp, seed)
         times.append(time.perf_counter() - ts)
         if sum(times) + first > max_total_s:
             break
@@ -681,7 +683,7 @@ def output_paths(scene_path, output=None) -> tuple[Path, Path, bool]:
 def _check_outputs(paths, force: bool, create_dirs: bool) -> None:
     """Refuse existing outputs (unless ``force``) and missing directories (unless ``create_dirs``)
     before any work, without creating anything yet (a failed load leaves no empty directory)."""
-    from . import io
+    from mitsuba_airlight.tools import io
 
     for p in paths:
         p = Path(p)
@@ -694,7 +696,7 @@ def render_to_file(scene_path, output=None, integrator=None, spp=None, res=None,
                    seed=0, passes=None, exposure=None, progress=True, params=None, log=print) -> dict:
     """``airlight render``: load (with overrides), render, write the EXR (with a ``stderr`` layer when
     ≥ 4 passes were averaged) and a PNG preview next to it. Returns a summary dict."""
-    from . import io
+    from mitsuba_airlight.tools import io
 
     exr, png, create = output_paths(scene_path, output)
     _check_outputs((exr, png), force, create)
@@ -731,7 +733,7 @@ def _colorbar(fig, ax, im) -> None:
 def _compare_figure(path, a, b, rel, de, exposure, titles, force) -> None:
     from matplotlib.figure import Figure
     from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from . import io
+    from mitsuba_airlight.tools import io
 
     h, w = a.shape[:2]
     pw = 4.0
@@ -769,7 +771,7 @@ def compare(scene_path, spp=None, seconds=None, out_dir=None, force=False, *, re
     (default ``out/<scene>``, created): ``compare.png`` (test | reference | signed relative error of the
     luminance | ΔE2000), ``compare.exr`` (layers: test, reference, reference_stderr, relerr, deltaE),
     ``<test>.png``, ``<reference>.png`` and ``metrics.json``. Returns the metrics dict (+ ``files``)."""
-    from . import io, metrics
+    from mitsuba_airlight.tools import io, metrics
 
     test_spec = integrator_spec(integrator)
     ref_spec = integrator_spec(reference if reference is not None else REFERENCE)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import options
+from mitsuba_airlight.tools import options
 
 #: the default rotation axis direction (scene "up" of the lighthouse scene: +y)
 DEFAULT_AXIS = (0.0, 1.0, 0.0)
@@ -127,20 +127,6 @@ def _jit_kernels(history) -> tuple[int, int]:
     return len(ks), sum(1 for k in ks if not k.get("cache_hit"))
 
 
-def _render_frame(scene, spp: int, seed: int) -> np.ndarray:
-    import mitsuba as mi
-    from .errors import scene_error_in
-    try:
-        img = mi.render(scene, spp=int(spp), seed=int(seed))
-    except RuntimeError as e:  # mi.render wraps the integrator's exceptions (dr.custom)
-        cause = scene_error_in(e)
-        if cause is not None:
-            raise cause.with_traceback(None) from None
-        raise
-    a = np.array(img, dtype=np.float32)
-    return a[..., None] if a.ndim == 2 else a
-
-
 def frame_paths(out_dir, frames: int) -> list:
     return [Path(out_dir) / f"frame_{i:04d}.png" for i in range(frames)]
 
@@ -152,8 +138,8 @@ def animate(scene_path, frames: int, out_dir=None, spp=None, res=None, force: bo
     docstring). Returns an :class:`AnimationResult` (per-frame time, kernels compiled, RSS)."""
     import drjit as dr
     import mitsuba as mi
-    from . import io
-    from .render import SceneError, load_scene_info, _check_outputs
+    from mitsuba_airlight.tools import io
+    from mitsuba_airlight.tools.render import SceneError, load_scene_info, _check_outputs, render_image
 
     try:
         frames = int(frames)
@@ -196,7 +182,7 @@ def animate(scene_path, frames: int, out_dir=None, spp=None, res=None, force: bo
                 dr.make_opaque(T)      # never a literal in the kernel
                 tp[f"{k}.to_world"] = T
             tp.update()
-            img = _render_frame(scene, spp, seed)
+            img = render_image(scene, spp, seed)
             dt = time.perf_counter() - t0
             n_k, n_c = _jit_kernels(dr.kernel_history())
             png = ""

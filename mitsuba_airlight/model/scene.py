@@ -20,8 +20,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import angular
-from .errors import SceneError
+from mitsuba_airlight.core import angular
+from mitsuba_airlight.errors import SceneError
 
 #: most null-BSDF medium boundaries followed along one camera or shadow ray
 MAX_CROSSINGS = 8

@@ -66,7 +66,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from . import options
+from mitsuba_airlight.tools import options
 
 #: the short parameter names: (mi.traverse key suffix, transform)
 PARAMETERS = {
@@ -628,7 +628,7 @@ def plot(res: FitResult, path, force: bool = False, create_dirs: bool = False, t
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from .io import atomic_path
+    from mitsuba_airlight.tools.io import atomic_path
 
     it = np.arange(1, res.iters + 1)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
@@ -693,11 +693,11 @@ def load_fit_scene(scene_path, integrator=None, spp=DEFAULT_SPP, res=None, param
     other rays than the loss's (badly so in the pixel that contains a point light, where the
     radiance ~ 1/distance varies by orders of magnitude within the pixel).
 
-    Returns ``(scene, info)`` (:class:`mitsuba_airlight.render.SceneInfo`)."""
+    Returns ``(scene, info)`` (:class:`mitsuba_airlight.tools.render.SceneInfo`)."""
     import math as _m
     import xml.etree.ElementTree as ET
     import mitsuba as mi
-    from .render import ensure_variant, load_prepared, prepare_scene_xml
+    from mitsuba_airlight.tools.render import ensure_variant, load_prepared, prepare_scene_xml
 
     if not mi.variant():
         ensure_variant()
@@ -734,8 +734,8 @@ def run_fit(target_path, scene_path, names, out_dir=None, force=False, integrato
             params=None, log=print, loss="relative") -> FitResult:
     """``airlight fit``: read the target EXR, load the scene at its resolution, fit, write
     ``fit.json``, ``fit.png`` and ``fitted.exr`` into ``out_dir``."""
-    from .io import OutputExistsError, check_writable, read_exr, write_exr, write_json
-    from .render import SceneError
+    from mitsuba_airlight.tools.io import OutputExistsError, check_writable, read_exr, write_exr, write_json
+    from mitsuba_airlight.tools.render import SceneError
 
     target_path, scene_path = Path(target_path), Path(scene_path)
     out = Path(out_dir) if out_dir else Path("out") / f"fit_{scene_path.stem}"

@@ -12,15 +12,15 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import animate, bench, fit, options
-from .options import INTEGRATOR_CHOICES, CliError  # noqa: F401  (part of this module's API)
+from mitsuba_airlight.tools import animate, bench, fit, options
+from mitsuba_airlight.tools.options import INTEGRATOR_CHOICES, CliError  # noqa: F401  (part of this module's API)
 
 #: the hint added to "output ... already exists" for a command that has --force
 FORCE_HINT = "; use --force to overwrite it"
 
 
 def cmd_render(args) -> int:
-    from .render import render_to_file
+    from mitsuba_airlight.tools.render import render_to_file
     options.setup_variant(args)
     render_to_file(args.scene, output=args.output, integrator=options.integrator_from(args), spp=args.spp,
                    res=args.res, force=args.force, seed=args.seed, passes=args.passes,
@@ -30,7 +30,7 @@ def cmd_render(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    from .render import compare
+    from mitsuba_airlight.tools.render import compare
     options.setup_variant(args)
     if args.seconds is not None and not args.seconds > 0:
         raise CliError(f"impossible time budget --seconds {args.seconds}: must be positive")
@@ -45,8 +45,8 @@ def cmd_info(args) -> int:
     import platform
     import drjit as dr
     import mitsuba as mi
-    from . import __version__
-    from ._env import loaded_llvm_version, MIN_LLVM
+    from mitsuba_airlight import __version__
+    from mitsuba_airlight._env import loaded_llvm_version, MIN_LLVM
     v = loaded_llvm_version()
     print(f"mitsuba-airlight {__version__}")
     print(f"python           {platform.python_version()}")
@@ -116,9 +116,9 @@ def main(argv=None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
-    from .render import SceneError
-    from ._env import AirlightEnvironmentError
-    from .io import OutputExistsError
+    from mitsuba_airlight.tools.render import SceneError
+    from mitsuba_airlight._env import AirlightEnvironmentError
+    from mitsuba_airlight.tools.io import OutputExistsError
     try:
         return args.func(args)
     except (CliError, SceneError, AirlightEnvironmentError) as e:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .io import auto_exposure, luminance, to_rgb3
+from mitsuba_airlight.tools.io import auto_exposure, luminance, to_rgb3
 
 
 def _pair(a, b):
@@ -73,7 +73,7 @@ def delta_e2000_stats(a, b, exposure: float | None = None) -> dict:
 def agreement_rate(a, b, stderr, k: float = 4.0, atol: float | None = None) -> float:
     """Fraction of pixels where ``|a - b| ≤ k·stderr + atol`` in every channel.
 
-    ``stderr``: per-pixel standard error of ``b`` (e.g. from :func:`mitsuba_airlight.render.render`
+    ``stderr``: per-pixel standard error of ``b`` (e.g. from :func:`mitsuba_airlight.tools.render.render`
     with ≥ 4 passes). ``atol`` (default ``1e-6 · max|b|``) lets pixels with zero estimated error (black
     background) agree when both images are (numerically) equal.
     """
@@ -103,7 +103,7 @@ def signed_relative_error(a, b, eps: float | None = None, per_channel: bool = Fa
 
 def compare_images(a, b, stderr=None, exposure: float | None = None, rel_eps: float = 1e-2) -> dict:
     """All scalar metrics in one dict (the ``metrics`` part of ``metrics.json``). ``exposure`` (default:
-    :func:`~mitsuba_airlight.io.auto_exposure` of ``b``) is applied before ΔE2000 and before the relative
+    :func:`~mitsuba_airlight.tools.io.auto_exposure` of ``b``) is applied before ΔE2000 and before the relative
     MSE (so ``rel_eps`` is in display units: 1 = the reference's 99.5th-percentile luminance); RMSE and
     its noise floor are in scene radiance units."""
     a, b = _pair(a, b)

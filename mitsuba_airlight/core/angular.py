@@ -1,6 +1,6 @@
 r"""Angular fits: integrating a smooth angular residual against the exponential weight, exactly.
 
-The dual formulation (:mod:`mitsuba_airlight.dual`) writes the air-light integrand on each half of a
+The dual formulation (:mod:`mitsuba_airlight.core.dual`) writes the air-light integrand on each half of a
 ray as :math:`e^{-Hv} f(v)/(1+v^2)` (near half, :math:`v\in(0,1]`; the far half maps onto
 :math:`v = -1/w \ge 1`). The part of :math:`f` that is linear in the half's bounded variable is
 integrated exactly with the exponential integral (the :math:`I_0, I_1, J_0, J_1, J_e` terms). What
@@ -33,10 +33,10 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import NamedTuple
-
 import drjit as dr
 import numpy as np
+
+from mitsuba_airlight.core.geometry import Cosine, Geometry  # noqa: F401  (Cosine: part of the angular API)
 
 def miller_extra(K: int) -> int:
     """Depth beyond K of the backward continued fraction for the Bessel ratios: measured (against
@@ -130,26 +130,6 @@ def nodes(K: int):
 INV_FOURPI = 1.0 / (4.0 * np.pi)
 
 
-class Cosine(NamedTuple):
-    r"""The scattering cosine an angular function receives from the core, with its complements.
-
-    ``mu = dot(direction to light, ray direction)`` (Mitsuba's HG convention), ``one_minus = 1 - mu``
-    and ``one_plus = 1 + mu``, each formed without cancellation: the core has them in closed form from
-    its ray parameter (:meth:`mitsuba_airlight.dual.Geometry.point_v`: with v, ``1 - mu = 2v^2/(1+v^2)``,
-    ``1 + mu = 2/(1+v^2)``), while ``1 - mu`` rounded from a float32 ``mu`` near 1 keeps an absolute
-    error of ~6e-8. Phase functions that are smooth in ``mu`` read ``.mu`` alone; a peaked one (HG
-    with |g| -> 1, see :func:`hg`) needs the complement at its peak. Positional: unpacks as
-    ``mu, one_minus, one_plus``."""
-    mu: object
-    one_minus: object
-    one_plus: object
-
-    @staticmethod
-    def of_mu(mu) -> "Cosine":
-        """The complements by subtraction, for callers that only have ``mu`` (cancels near ±1)."""
-        return Cosine(mu, 1.0 - mu, 1.0 + mu)
-
-
 def hg(cos, g):
     r"""Henyey–Greenstein, Mitsuba's convention: ``mu = dot(direction to light, ray direction)``.
 
@@ -195,14 +175,13 @@ U_MAX = 1e30
 
 def _geometry(o, d, p, geo):
     if geo is None:
-        from .dual import Geometry  # lazy: dual imports this module
         geo = Geometry.of(o, d, p)
     return geo
 
 
 def cone_crossings_u(geo, axis, cos_angle):
     r"""Cone crossings relative to the light's closest point on the ray: ``(u1, u2, ok1, ok2)``,
-    ``t = t_h + h u`` (``geo``: :class:`mitsuba_airlight.dual.Geometry`).
+    ``t = t_h + h u`` (``geo``: :class:`mitsuba_airlight.core.geometry.Geometry`).
 
     With ``x(t) - p = h (u d - n)``, ``A = axis·d``, ``B = axis·n`` the cone
     ``(axis·(x-p))^2 = c^2 |x-p|^2`` is the quadratic ``(A^2 - c^2) u^2 - 2AB u + (B^2 - c^2) = 0``
@@ -251,10 +230,10 @@ def cone_crossings(o, d, p, axis, cos_angle, geo=None, double=False):
     """Ray parameters t where the ray o + t d crosses the cone {x : angle(x - p, axis) = acos(cos_angle)}.
 
     Solved relative to the light's closest point on the ray (:func:`cone_crossings_u`; ``geo``, the
-    core's :class:`mitsuba_airlight.dual.Geometry` of the ray and light, is computed if not given:
+    core's :class:`mitsuba_airlight.core.geometry.Geometry` of the ray and light, is computed if not given:
     ``d`` is normalized there, in double precision). Returns two arrays, NaN where there is no
     crossing (a ray tangent to the cone gives a double root: harmless): of the ray's Float type, or
-    of double precision with ``double`` (breakpoints for :func:`mitsuba_airlight.dual.inscatter`,
+    of double precision with ``double`` (breakpoints for :func:`mitsuba_airlight.core.dual.inscatter`,
     which forms v = v(t) in double: a float32 t ~ |p - o| is off by ulp(t)/h in u)."""
     geo = _geometry(o, d, p, geo)
     u1, u2, ok1, ok2 = cone_crossings_u(geo, axis, cos_angle)
@@ -275,7 +254,7 @@ def cone_interval(o, d, p, axis, cos_angle, t_a, t_b, geo=None, double=False):
     from the origin). An end of the segment that is not clipped is returned unchanged.
 
     With ``double`` the ends come back in double precision (t = t_h + h u formed and kept in double),
-    as :func:`mitsuba_airlight.dual.inscatter` accepts them: rounded to a float32 t ~ |p - o| they
+    as :func:`mitsuba_airlight.core.dual.inscatter` accepts them: rounded to a float32 t ~ |p - o| they
     would be off by ulp(t)/h in u, for a ray grazing the apex a large error at a hard cone edge."""
     geo = _geometry(o, d, p, geo)
     F = type(geo.h)

@@ -1,7 +1,7 @@
 """The options the ``airlight`` subcommands share, and their conversion to library arguments.
 
 Every subcommand's parser is built from these functions: ``render``, ``compare`` and ``info`` in
-:func:`mitsuba_airlight.cli.build_parser`, ``animate``, ``bench`` and ``fit`` in the
+:func:`mitsuba_airlight.tools.cli.build_parser`, ``animate``, ``bench`` and ``fit`` in the
 ``add_parser(subparsers)`` of their own modules. An option such as ``-D`` is declared here once.
 
 Imports point one way: :mod:`.cli` imports the tool modules (:mod:`.animate`, :mod:`.bench`,
@@ -100,7 +100,7 @@ def parse_pairs(items, what: str) -> dict:
 
 
 def scene_params(args) -> dict:
-    """``-D NAME=VALUE`` options -> the ``params`` of :func:`mitsuba_airlight.render.load_scene`."""
+    """``-D NAME=VALUE`` options -> the ``params`` of :func:`mitsuba_airlight.tools.render.load_scene`."""
     return parse_pairs(getattr(args, "define", None), "scene parameter")
 
 
@@ -113,7 +113,7 @@ def integrator_from(args):
         return name
     if name is None:
         raise CliError("-I/--integrator-param needs --integrator")
-    from .render import integrator_spec
+    from mitsuba_airlight.tools.render import integrator_spec
     spec = integrator_spec(name)
     spec.update(extra)
     return spec
@@ -126,5 +126,5 @@ def exposure_from(args):
 
 def setup_variant(args) -> None:
     """Set ``--variant`` (default :data:`DEFAULT_VARIANT`), then register this package's plugins."""
-    from .render import ensure_variant
+    from mitsuba_airlight.tools.render import ensure_variant
     ensure_variant(getattr(args, "variant", None) or DEFAULT_VARIANT)

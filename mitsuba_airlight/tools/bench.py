@@ -40,7 +40,7 @@ from mitsuba_airlight.tools import options
 
 DEFAULT_SCENES = ("point_fog", "hg_halo", "lighthouse", "street")
 DEFAULT_DEGREES = (2, 4, 6, 8, 12, 16)
-SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
+SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"  # the repository's scenes/
 MAX_LANES = 1 << 24
 THRESHOLDS = (1e-2, 1e-3)
 #: scenes whose reference can be checked against reference.inscatter (one point light, unbounded fog)

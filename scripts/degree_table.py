@@ -1,8 +1,9 @@
 """Error of the analytic core against the float64 reference, by fit degree K and HG asymmetry g.
 
-For each g, a fixed set of random rays (seeded) through an HG medium, passing both close to the light
-and far from it, finite and infinite, camera before and behind the light; max and median relative
-error of the float32 kernel (and the float64 run of the same code, which isolates the formula error).
+For each g, a fixed set of random rays (seeded: :func:`mitsuba_airlight.reference.rays.near_light_rays`)
+through an HG medium, passing both close to the light and far from it, finite and infinite, camera
+before and behind the light; max and median relative error of the float32 kernel (and the float64 run
+of the same code, which isolates the formula error).
 Prints a markdown table (the README embeds it) and optionally writes CSV.
 
     .venv/bin/python scripts/degree_table.py [--rays 200] [--csv out/degree_table.csv]
@@ -21,28 +22,14 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from mitsuba_airlight.core import dual  # noqa: E402
-from mitsuba_airlight import reference
-
-f32 = lambda x: np.asarray(x, dtype=np.float32).astype(float)  # noqa: E731
-
-
-def rays(n, seed):
-    rng = np.random.default_rng(seed)
-    o = rng.uniform(-3, 3, (n, 3))
-    p = f32([0.2, -0.1, 0.4])
-    # aim a third of the rays within 0.05 of the light, the rest anywhere
-    tgt = p + rng.normal(size=(n, 3)) * np.where(rng.uniform(size=(n, 1)) < 1 / 3, 0.05, 2.0)
-    d = tgt - o
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    tb = np.where(rng.uniform(size=n) < 0.5, np.inf, rng.uniform(1, 12, n))
-    st = np.exp(rng.uniform(np.log(0.02), np.log(3.0), n))
-    return f32(o), f32(d), p, tb, f32(st)
+from mitsuba_airlight import reference  # noqa: E402
+from mitsuba_airlight.reference.rays import f32, near_light_rays  # noqa: E402
 
 
 def table(n_rays=200, degrees=range(0, 17), gs=(0.3, 0.6, 0.9, 0.99), seed=1):
     rows = []
     for g in gs:
-        o, d, p, tb, st = rays(n_rays, seed)
+        o, d, p, tb, st = near_light_rays(n_rays, seed)
         ref = np.array([reference.inscatter(o[i], d[i], 0.0, tb[i], p, 1.0, st[i], 0.8 * f32(st[i]),
                                             phase=g) for i in range(n_rays)])
         for K in degrees:

@@ -4,13 +4,16 @@ agreement with the float64 reference (:mod:`mitsuba_airlight.reference`) on a ra
 
     python scripts/fuzz.py [--rays 1000000] [--batch 131072] [--ref-per-batch 64] [--seed 0]
 
-The rays are drawn like the property tests' (``tests/test_properties.py``): camera near the origin or up
-to 1e5 away; light anywhere (in front, behind the camera, on the ray line, 1e-8..1 of its distance off
-it, at the camera, up to 1e5 away); segments of length 0 … inf; σ_t 0 … 1e3, albedo 0 … 1. Case classes
-(one kernel each): ``isotropic``, ``hg`` (g from a fixed list, per batch), ``spot`` (cone and g from
-fixed lists). Exclusions from the reference comparison are those of the property tests (reference not a
-normal float32, light within 1e-6 × distance of the segment). Prints a summary per class: rays, NaN/Inf,
-negative, zero-length not exactly 0, compared, max relative error, over the documented bound.
+The rays are :func:`mitsuba_airlight.reference.rays.mixed_rays`, the classes the property tests
+(``tests/test_properties.py``) draw too: camera near the origin or up to 1e5 away; light anywhere (in
+front, behind the camera, on the ray line, 1e-8..1 of its distance off it, at the camera, up to 1e5
+away); segments of length 0 … inf; σ_t 0 … 1e3, albedo 0 … 1. Case classes (one kernel each):
+``isotropic``, ``hg`` (g from a fixed list, per batch), ``spot`` (cone and g from fixed lists).
+Exclusions from the reference comparison and the bounds are the property tests'
+(:func:`~mitsuba_airlight.reference.rays.excluded`: reference not a normal float32, light within 1e-6 ×
+distance of the segment; :func:`~mitsuba_airlight.reference.rays.hg_bound`). Prints a summary per
+class: rays, NaN/Inf, negative, zero-length not exactly 0, compared, max relative error, over the
+documented bound.
 """
 from __future__ import annotations
 
@@ -23,58 +26,12 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 
-from test_properties import core, excluded, hg_bound, run_reference  # noqa: E402
-
-f32 = lambda x: np.asarray(x, dtype=np.float32).astype(float)  # noqa: E731
+from mitsuba_airlight.core import dual  # noqa: E402
+from mitsuba_airlight.reference.rays import case_reference, excluded, hg_bound, mixed_rays  # noqa: E402
 
 G_LIST = [0.3, -0.6, 0.9, -0.9, 0.99, -0.99]
 SPOT_LIST = [((20.0, 12.0), 0.0), ((9.0, 6.0), 0.6), ((45.0, 45.0), 0.0), ((80.0, 30.0), -0.5)]
-
-
-def _unit(rng, n):
-    v = rng.normal(size=(n, 3))
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
-
-
-def draw_rays(rng, n, spot=False):
-    """n random rays (numpy, float32-representable values) as a dict of columns."""
-    far_o = rng.uniform(size=n) < 0.2
-    o = rng.uniform(-1, 1, (n, 3)) * np.where(far_o, 1e5, 10.0)[:, None]
-    d = f32(_unit(rng, n))
-    d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    a = _unit(rng, n)
-    nn = a - np.sum(a * d, axis=1, keepdims=True) * d
-    nn /= np.linalg.norm(nn, axis=1, keepdims=True)
-    t_h = np.where(rng.uniform(size=n) < 0.5, rng.uniform(-30, 60, n), 10 ** rng.uniform(-3, 5, n))
-    mode = rng.integers(0, 7, n)   # free, free, behind, on_ray, near_ray, at_camera, far
-    hfree = 10 ** rng.uniform(-3, 2, n)
-    hnear = 10 ** rng.uniform(-8, 0, n) * np.maximum(np.abs(t_h), 1e-3)
-    p = o + t_h[:, None] * d + hfree[:, None] * nn
-    p = np.where((mode == 2)[:, None], o - np.abs(t_h)[:, None] * d + 10 ** rng.uniform(-3, 1, n)[:, None] * nn, p)
-    p = np.where((mode == 3)[:, None], o + t_h[:, None] * d, p)
-    p = np.where((mode == 4)[:, None], o + t_h[:, None] * d + hnear[:, None] * nn, p)
-    p = np.where((mode == 5)[:, None], o, p)
-    p = np.where((mode == 6)[:, None], o + rng.uniform(-1e5, 1e5, (n, 3)), p)
-    u = rng.uniform(size=n)
-    t_a = np.where(u < 0.5, 0.0, np.where(u < 0.75, rng.uniform(0, 30, n), 10 ** rng.uniform(-6, 5, n)))
-    u = rng.uniform(size=n)
-    length = np.where(u < 0.1, 0.0, np.where(u < 0.55, 10 ** rng.uniform(-6, 5, n), np.inf))
-    t_a = f32(t_a)
-    t_b = f32(t_a + length)
-    sigma_t = np.where(rng.uniform(size=n) < 0.15, 0.0, 10 ** rng.uniform(-6, 3, n))
-    albedo = np.where(rng.uniform(size=n) < 0.3, 1.0, rng.uniform(0, 1, n))
-    sigma_s = albedo * np.where(sigma_t > 0, sigma_t, 0.1)
-    cols = dict(o=f32(o), d=d, p=f32(p), t_a=t_a, t_b=t_b, sigma_t=f32(sigma_t), sigma_s=f32(sigma_s),
-                I=f32(10 ** rng.uniform(-2, 3, n)))
-    if spot:
-        toward = rng.uniform(size=n) < 0.5
-        tgt = o + rng.uniform(0, 40, n)[:, None] * d - p
-        nt = np.linalg.norm(tgt, axis=1, keepdims=True)
-        ax = np.where(toward[:, None] & (nt > 1e-6), tgt / np.maximum(nt, 1e-300), _unit(rng, n))
-        cols["axis"] = f32(ax / np.linalg.norm(ax, axis=1, keepdims=True))
-    return cols
 
 
 def case_of(cols, i):
@@ -116,10 +73,10 @@ def run(args):
             cone, g = SPOT_LIST[(k // 3) % len(SPOT_LIST)]
             name = f"spot {cone[0]:g}/{cone[1]:g} g={g:+.1f}"
         k += 1
-        cols = draw_rays(rng, n, spot=cone is not None)
+        cols = mixed_rays(n, rng, spot=cone is not None)
         spot = None if cone is None else (cols["axis"], cone[0], cone[1])
-        got = core(cols["o"], cols["d"], cols["t_a"], cols["t_b"], cols["p"], cols["sigma_t"], cols["sigma_s"],
-                   cols["I"], g=g, spot=spot)
+        got = dual.evaluate_numpy(cols["o"], cols["d"], cols["t_a"], cols["t_b"], cols["p"], cols["sigma_t"],
+                                  cols["sigma_s"], cols["I"], g=g, spot=spot)
         bound = hg_bound(g) if cone is None else max(1e-3, hg_bound(g))
         s = classes.setdefault(name, Stats(bound))
         s.rays += n
@@ -134,7 +91,7 @@ def run(args):
                 s.examples[what] = (case_of(cols, idx[0]), float(got[idx[0]]), None)
         for i in rng.choice(n, size=min(args.ref_per_batch, n), replace=False):
             c = case_of(cols, i)
-            ref = run_reference(c, g, cone)
+            ref = case_reference(c, g, cone)
             if excluded(c, ref) or not np.isfinite(got[i]):
                 continue
             s.compared += 1

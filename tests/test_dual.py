@@ -13,6 +13,7 @@ import pytest
 
 from mitsuba_airlight.core import angular, dual
 from mitsuba_airlight import reference
+from mitsuba_airlight.reference import rays as hard_rays
 
 import golden
 
@@ -107,7 +108,7 @@ def test_golden_float64_anisotropic_converges_with_degree():
 @pytest.mark.parametrize("g", [0.0, 0.7, -0.95])
 def test_reduced_matches_unreduced(g):
     """The reduced (3 Ei) and original (4 Ei) evaluations agree to float32 rounding."""
-    o, d, p, tb = random_rays(64, seed=3)
+    o, d, p, tb = hard_rays.uniform_rays(64, seed=3)
     spot = None if g else (np.array([0.0, -1.0, 0.0]), 40.0, 25.0)
     a = dual.evaluate_numpy(o, d, 0.0, tb, p, 0.5, 0.4, 2.0, g=g, spot=spot, reduced=True)
     b = dual.evaluate_numpy(o, d, 0.0, tb, p, 0.5, 0.4, 2.0, g=g, spot=spot, reduced=False)
@@ -119,21 +120,11 @@ def test_reduced_matches_unreduced(g):
 # Random rays: many in one kernel, against the reference
 # ---------------------------------------------------------------------------------------------
 
-def random_rays(n, seed, behind=False):
-    rng = np.random.default_rng(seed)
-    o = rng.uniform(-2, 2, (n, 3))
-    d = rng.normal(size=(n, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    p = np.array([0.3, -0.2, 0.5])
-    tb = np.where(rng.uniform(size=n) < 0.5, np.inf, rng.uniform(0.5, 10, n))
-    return f32(o), f32(d), p, tb
-
-
 @pytest.mark.parametrize("g", [0.0, 0.3, -0.6, 0.9, -0.9, 0.99])
 @pytest.mark.parametrize("sigma_t", [0.05, 1.0, 8.0])
 def test_random_rays_hg(g, sigma_t):
     n = 40
-    o, d, p, tb = random_rays(n, seed=int(1000 * g + 10 * sigma_t) % 2**31)
+    o, d, p, tb = hard_rays.uniform_rays(n, seed=int(1000 * g + 10 * sigma_t) % 2**31)
     got = dual.evaluate_numpy(o, d, 0.0, tb, p, sigma_t, 0.7 * sigma_t, 3.0, g=g)
     ref = np.array([reference.inscatter(o[i], d[i], 0.0, tb[i], p, 3.0, f32(sigma_t), f32(0.7 * sigma_t),
                                         phase=float(f32(g))) for i in range(n)])
@@ -146,13 +137,7 @@ def test_random_rays_hg(g, sigma_t):
 def test_random_rays_spot_cone_edges():
     """Rays through a narrow spot cone, many of them grazing its edges."""
     n = 60
-    rng = np.random.default_rng(7)
-    p = np.array([0.0, 2.0, 0.0])
-    axis = np.array([0.0, -1.0, 0.0])
-    o = f32(np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-1, 1, n), np.full(n, 4.0)]))
-    tgt = np.column_stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1, 1.5, n), np.zeros(n)])
-    d = tgt - o
-    d = f32(d / np.linalg.norm(d, axis=1, keepdims=True))
+    o, d, p, axis = hard_rays.spot_cone_edge_rays(n, seed=7)
     for g in (0.0, 0.6):
         got = dual.evaluate_numpy(o, d, 0.0, np.inf, p, 0.4, 0.3, 5.0, g=g, spot=(axis, 20.0, 12.0))
         ref = np.array([reference.inscatter(o[i], d[i], 0.0, np.inf, p, 5.0, f32(0.4), f32(0.3),
@@ -260,37 +245,19 @@ def test_hg_near_one_finite(g):
     assert rel(got, ref) < 5e-2
 
 
-def peak_rays(n, seed):
-    """Rays passing 3e-5 .. 1e-2 of its distance (0.3 .. 30) beside the light, so that a long part
-    of them looks at the light along the ray (the forward HG peak, mu -> 1, before the light) or
-    away from it (the backward peak, mu -> -1, past it); finite (ending past the light) or not,
-    vacuum to sigma_t = 3."""
-    rng = np.random.default_rng(seed)
-    o = f32(rng.uniform(-2, 2, (n, 3)))
-    d = rng.normal(size=(n, 3))
-    d = f32(d / np.linalg.norm(d, axis=1, keepdims=True))
-    dist = np.exp(rng.uniform(np.log(0.3), np.log(30), n))
-    off = np.exp(rng.uniform(np.log(3e-5), np.log(1e-2), n)) * dist
-    e = rng.normal(size=(n, 3))
-    e -= (e * d).sum(1, keepdims=True) * d
-    p = f32(o + dist[:, None] * d + off[:, None] * e / np.linalg.norm(e, axis=1, keepdims=True))
-    tb = np.where(rng.uniform(size=n) < 0.5, np.inf, dist * rng.uniform(1.01, 4, n))
-    st = f32(np.where(rng.uniform(size=n) < 0.2, 0.0, np.exp(rng.uniform(np.log(3e-3), np.log(3.0), n))))
-    return o, d, p, tb, st, f32(np.maximum(st, 0.05) * 0.8)
-
-
 @pytest.mark.parametrize("g", [0.99, -0.99])
 def test_hg_near_the_peak_float32(g):
     """HG |g| = 0.99 on rays through the lobe's peak (float32 against the reference at the float32 g),
-    within the |g| <= 0.99 bound, and with a median error at float32 rounding level.
+    within the |g| <= 0.99 bound, and with a median error at float32 rounding level (measured: max
+    2.8e-6 / 1.7e-5 for g = 0.99 / -0.99, median 4.5e-7 / 5.6e-7).
 
-    Issue 12.8, before: max 2.5e-3 / 1.1e-3 (g = 0.99 / -0.99), median 2.1e-4 / 4.1e-4. Two float32
-    cancellations: 1 + g^2 - 2 g mu, which is (1 - g)^2 = 1e-4 at the peak and lost ~1e-7 absolute
-    (angular.hg now gets 1 -/+ mu in closed form, angular.Cosine), and, for the forward lobe, the near
-    line through f at the segment start, i.e. at the peak (dual.inscatter: its line terms and the
-    residual cancelled; the line now starts at the top of the peak's breakpoint ladder). After:
-    max 2.8e-6 / 1.7e-5, median 4.5e-7 / 5.6e-7."""
-    o, d, p, tb, st, ss = peak_rays(400, seed=3)
+    Two float32 cancellations are at stake here: 1 + g^2 - 2 g mu, which is (1 - g)^2 = 1e-4 at the
+    peak and loses ~1e-7 absolute when formed from mu (angular.hg gets 1 -/+ mu in closed form,
+    angular.Cosine), and, for the forward lobe, a near line through f at the segment start, i.e. at
+    the peak, whose line terms and residual cancel (dual.inscatter starts the line at the top of the
+    peak's breakpoint ladder). Left in, the two give max 2.5e-3 / 1.1e-3 and median 2.1e-4 / 4.1e-4
+    on these rays."""
+    o, d, p, tb, st, ss = hard_rays.hg_peak_rays(400, seed=3)
     got = dual.evaluate_numpy(o, d, 0.0, tb, p, st, ss, 1.0, g=g)
     ref = np.array([reference.inscatter(o[i], d[i], 0.0, tb[i], p[i], 1.0, st[i], ss[i], phase=float(f32(g)))
                     for i in range(len(o))])
@@ -341,7 +308,7 @@ def test_hg_at_the_core_nodes_vs_mpmath(g):
     closed form), v in [1e-6, 1] and w in [-1, -1e-6] (the forward and the backward peak), against
     mpmath at the same float32 v, w and g: relative error <= 1e-6 (measured 3e-7). From mu alone
     (the complements by subtraction, angular.Cosine.of_mu) it is 1.6e-1 at |g| = 0.999, 1.7e-3 at
-    0.99 (checked here too); the formula before issue 12.8, 1 + g^2 - 2 g mu, was 1.4e-1, 1.8e-3."""
+    0.99 (checked here too); the textbook form 1 + g^2 - 2 g mu gives 1.4e-1, 1.8e-3."""
     from drjit.llvm.ad import Float, Array3f
     n = 80
     x = f32(np.geomspace(1e-6, 1.0, n))
@@ -397,44 +364,6 @@ def test_grey_and_chromatic_paths_agree():
 # Spot lights: cone crossings solved relative to the light's closest point (issue 8)
 # ---------------------------------------------------------------------------------------------
 
-def _unit(v):
-    v = np.asarray(v, dtype=float)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def _rotate(v, k, ang):
-    """v rotated by ang about the unit axis k (Rodrigues)."""
-    return v * math.cos(ang) + np.cross(k, v) * math.sin(ang) + k * (k @ v) * (1 - math.cos(ang))
-
-
-def _spot_rays(D, h_rels, n_per, seed, o_scale=1.0):
-    """Rays from near o_scale * (random) with the light D away, passing h = h_rel D from it, the spot
-    axis (a) tilted off -d or +d (the beam along the ray, toward or away from the camera), (b) with a
-    cone edge (cutoff or beam) through a point of the ray near its closest point, (c) anywhere.
-    float32-representable inputs; the reference sees exactly these."""
-    rng = np.random.default_rng(seed)
-    rows = []
-    for h_rel in h_rels:
-        for i in range(n_per):
-            d = f32(_unit(rng.normal(size=3)))
-            o = f32(o_scale * rng.uniform(-1, 1, 3))
-            n = _unit(np.cross(d, rng.normal(size=3)))
-            h = h_rel * D
-            p = f32(o + D * math.sqrt(1 - h_rel * h_rel) * d + h * n)
-            kind = i % 3
-            if kind == 0:
-                ax = (d if i % 2 else -d) + rng.normal(size=3) * 10 ** rng.uniform(-6, -1)
-            elif kind == 1:
-                t_h = float(d @ (p - o))
-                to = _unit(o + (t_h + 3 * h * rng.normal()) * d - p)
-                edge = math.radians(rng.choice([20.0, 12.0])) * (1 + 0.3 * rng.uniform(-1, 1))
-                ax = _rotate(to, _unit(np.cross(to, rng.normal(size=3))), edge)
-            else:
-                ax = rng.normal(size=3)
-            rows.append((o, d, p, f32(_unit(ax)), h_rel))
-    return rows
-
-
 def _spot_compare(rows, cone, g, sigma_t):
     o, d, p, ax = (np.array([r[k] for r in rows]) for k in range(4))
     st = float(f32(sigma_t))
@@ -458,7 +387,7 @@ def test_spot_light_far_from_the_origin(D, cone):
     """The light 1e4 / 1e5 from the camera (near the origin), the ray passing 1e-4 .. 1 x that distance
     from it. Absolute-coordinate crossings (q = o - p, |q|^2 ~ D^2 in the quadratic) and a quadratic
     that assumed |d| = 1 for the float32 input d gave O(1) errors here, in float64 too."""
-    rows = _spot_rays(D, [1e-4, 1e-3, 1e-2, 0.1, 1.0], 9, seed=int(D) % 97 + int(cone[0]))
+    rows = hard_rays.spot_rays(D, [1e-4, 1e-3, 1e-2, 0.1, 1.0], 9, seed=int(D) % 97 + int(cone[0]))
     g32, g64, ref = _spot_compare(rows, cone, 0.5, 2.0 / D)
     assert np.all(np.isfinite(g32)) and np.all(g32 >= 0) and np.all(np.isfinite(g64))
     # rays that barely touch the cone (L below 1e-6 of the batch's largest) are ill-conditioned in
@@ -471,7 +400,7 @@ def test_spot_light_far_from_the_origin(D, cone):
 def test_spot_camera_and_light_far_from_the_origin():
     """Camera and light both ~1e5 from the origin, 10 apart (float32 positions have ulp 8e-3 there:
     the reference sees the rounded ones)."""
-    rows = _spot_rays(10.0, [1e-3, 1e-2, 0.1, 1.0], 9, seed=11, o_scale=1e5)
+    rows = hard_rays.spot_rays(10.0, [1e-3, 1e-2, 0.1, 1.0], 9, seed=11, o_scale=1e5)
     g32, g64, ref = _spot_compare(rows, (20.0, 12.0), 0.0, 0.2)
     e32, e64 = _rel_err(g32, ref, 1e-6), _rel_err(g64, ref, 1e-6)
     assert e64.max() <= 1e-4, e64.max()
@@ -484,7 +413,7 @@ def test_spot_ray_through_the_apex(cone):
     The crossings' coefficients in u = (t - t_h)/h do not depend on h, so float64 stays accurate as
     h -> 0; float32 is limited by its t (ulp(t)/h in u, see tests/test_properties.py) and is only
     checked to be finite there."""
-    rows = _spot_rays(1.0, [1e-9, 1e-7, 1e-5], 9, seed=5)
+    rows = hard_rays.spot_rays(1.0, [1e-9, 1e-7, 1e-5], 9, seed=5)
     g32, g64, ref = _spot_compare(rows, cone, 0.3, 0.4)
     assert np.all(np.isfinite(g32)) and np.all(g32 >= 0)
     e64 = _rel_err(g64, ref, 1e-9)
@@ -514,7 +443,7 @@ def test_spot_cone_crossings_relative_vs_angles(double):
     F, A3 = (Float64, Array3f64) if double else (Float, Array3f)
     rows = []
     for D in (1.0, 1e3, 1e5):
-        rows += _spot_rays(D, [1e-6, 1e-3, 1.0], 6, seed=int(math.log10(D)) + 20)
+        rows += hard_rays.spot_rays(D, [1e-6, 1e-3, 1.0], 6, seed=int(math.log10(D)) + 20)
     o, d, p, ax = (np.array([r[k] for r in rows]) for k in range(4))
     vec = lambda x: A3(*(F(x[:, k]) for k in range(3)))  # noqa: E731
     O, Dv, P, AX = vec(o), vec(d), vec(p), vec(ax)
@@ -526,7 +455,7 @@ def test_spot_cone_crossings_relative_vs_angles(double):
                for a, b, e, f in zip(u1.numpy(), ok1.numpy(), u2.numpy(), ok2.numpy())]
         for i in range(len(rows)):
             t_h, h, nn, dd = reference.closest_approach(o[i], d[i], p[i])
-            a_ = _unit(ax[i])
+            a_ = hard_rays.unit(ax[i])
             A, B = float(a_ @ dd), float(a_ @ nn)
             # direction from the light: sin(theta) d - cos(theta) n, theta = atan(u); cos psi = c
             R, phi = math.hypot(A, B), math.atan2(B, A)
@@ -554,7 +483,7 @@ def test_spot_ray_parallel_to_a_generator_and_tangent():
     gen = np.array([math.sin(cut), 0.0, math.cos(cut)])
     o = np.zeros(3)
     p_in, p_out = np.array([0.5, 0.0, 0.0]), np.array([-0.5, 0.0, 0.0])  # the ray enters / never does
-    rows = [(o, gen, p_in), (o, gen, p_out), (o, f32(_unit(gen + [0, 1e-6, 0])), p_in)]
+    rows = [(o, gen, p_in), (o, gen, p_out), (o, f32(hard_rays.unit(gen + [0, 1e-6, 0])), p_in)]
     # tangent: a ray in the plane z = 2 touching the cone circle of radius 2 tan(20 deg) at (0, r, 2)
     r = 2.0 * math.tan(cut)
     for eps in (0.0, 1e-4, -1e-4):
@@ -610,8 +539,8 @@ def test_spot_gradients_are_finite_at_degenerate_geometry():
 
 def test_spot_short_segment_far_from_the_light():
     """Found by scripts/fuzz.py: segments of length 1e-3 and 3e-5, well inside the cone of a spot 1e5
-    away, gave 0 in float32: in u = (t - t_h)/h both ends rounded to the same float32 value and the
-    lit-interval test took the segment for empty (now decided on t)."""
+    away, are lit (float32 and float64 within 1e-4 of the reference). In u = (t - t_h)/h both ends
+    round to the same float32 value, so whether the segment is empty is decided on t."""
     cases = [  # (o, d, p, axis, t_a, t_b, sigma_t, sigma_s, I, cone)
         ([-4.985712528, 1.282986879, 0.372981101], [0.853909748, -0.402225681, 0.330231196],
          [-31684.0546875, 83830.15625, -47176.703125], [0.313003629, -0.827667773, 0.465827018],
@@ -652,8 +581,8 @@ def _batch_errors(p, t_a, t_b, sigma_t, g, double):
 @pytest.mark.parametrize("g", [0.0, 0.5])
 def test_light_behind_camera_near_the_ray_line_sweep(g):
     """The light 1 behind the camera, 0 / 1e-6 / 1e-4 / 1e-2 off the ray line, sigma_t 1e-3 .. 1e3,
-    t in [0, 3] and [0, inf) (issue 8: the earlier Gauss rule in s = 1/(t - t_h) was off by up to 0.3
-    here, e^{-2 sigma_t/s}; measured now: isotropic <= 8e-7 float32, 2e-10 float64, HG <= 3e-6)."""
+    t in [0, 3] and [0, inf) (measured: isotropic <= 8e-7 float32, 2e-10 float64, HG <= 3e-6; a Gauss
+    rule in s = 1/(t - t_h) does not resolve e^{-2 sigma_t/s} here and is off by up to 0.3)."""
     hs, sts, tbs = [0.0, 1e-6, 1e-4, 1e-2], [1e-3, 1e-2, 0.1, 1.0, 10.0, 30.0, 100.0, 1e3], [3.0, math.inf]
     grid = [(h, s, tb) for h in hs for s in sts for tb in tbs]
     p = [[h, 0.0, -1.0] for h, _, _ in grid]
@@ -667,15 +596,10 @@ def test_light_behind_camera_near_the_ray_line_sweep(g):
 def test_vacuum_light_on_the_ray_line_batch(g):
     """More than 16 lanes (Dr.Jit's LLVM kernels flush subnormals there): vacuum, the light on or
     1e-9 .. 1e-7 of its distance off the ray line, behind the segment start, t_b finite or inf.
-    zeta = 1e-30 (v + i) with v ~ 1e9 falls into special.e1_scaled's float32 failure band (inf; see
-    dual.E1_BAND); before that, these segments took the Gauss rule in s."""
-    rng = np.random.default_rng(5)
+    zeta = 1e-30 (v + i) with v ~ 1e9 lies in special.e1_scaled's float32 failure band (inf; see
+    dual.E1_BAND), where the core takes -gamma - ln zeta instead (dual._S)."""
     n = 40
-    t_h = rng.uniform(-5.0, 20.0, n)
-    h = np.where(rng.uniform(size=n) < 0.3, 0.0, 10 ** rng.uniform(-9, -7, n) * np.maximum(np.abs(t_h), 1.0))
-    t_a = np.maximum(t_h, 0.0) + 10 ** rng.uniform(-1, 2, n)
-    t_b = np.where(rng.uniform(size=n) < 0.5, math.inf, t_a * 10 ** rng.uniform(0.01, 1, n))
-    p = np.column_stack([h, np.zeros(n), t_h])
+    p, t_a, t_b = hard_rays.vacuum_on_line_rays(n, seed=5)
     for double in (False, True):
         err = _batch_errors(p, t_a, t_b, np.zeros(n), g, double)
         bound = 1e-5 if not double else (1e-9 if g == 0 else 1e-6)   # HG: the residual fit's degree
@@ -686,8 +610,8 @@ def test_narrow_segments_float32_precision():
     """Segments that subtend < 3e-2 of the angle left beyond them (the Gauss rule in v): ahead of a
     light far down the ray, far from the origin (t ~ 700, ulp 6e-5), behind the camera, beside a
     light 1e4 away, starting at the closest point; vacuum to thick. The rule's nodes come from the
-    exact segment length and double-precision ends (the earlier rule rounded x = t_h - 1/s to float32:
-    7e-4 at t ~ 700)."""
+    exact segment length and double-precision ends (nodes x = t_h - 1/s rounded to float32 give 7e-4
+    at t ~ 700)."""
     cases = [  # (p, t_a, t_b, sigma_t)
         ([1e-3, 0, 700.0], 680.0, 680.01, 0.003), ([1e-3, 0, 700.0], 690.0, 699.0, 0.1),
         ([0.5, 0, 700.0], 0.0, 10.0, 0.0), ([1e-5, 0, 3.0], 0.0, 2.9, 30.0),
@@ -747,8 +671,8 @@ def test_narrow_segments_are_differentiable():
 
 def test_short_fix_splits_at_spot_beam_edges():
     """A far spot (distance ~1e3) whose beam edge (6 deg, cutoff 9 deg) crosses a narrow segment that
-    takes the aligned Gauss rule of dual._short_fix: the 6-point rule across the kink of the falloff
-    was 1.6e-3 off in float32 and float64 alike; the rule is now composite, split at the beam edges."""
+    takes the aligned Gauss rule of dual._short_fix. The rule is composite, split at the beam edges
+    (one 6-point rule across the kink of the falloff is 1.6e-3 off, in float32 and float64 alike)."""
     o = f32([0.8426, 0.6428, -0.5350])
     d = np.array([0.1587, 0.5175, -0.8409])
     d = f32(d / np.linalg.norm(d))
@@ -764,9 +688,10 @@ def test_short_fix_splits_at_spot_beam_edges():
 
 def test_line_terms_in_vacuum_like_media_float32():
     """Spot 9/6 lights 1e3..1e5 away (among them scripts/fuzz.py's light at (42334, 89281, 61330)) in
-    vacuum-like media: the line terms on a half just over LINE_MIN are differences of endpoint values
-    ~ |ln H| (H clamped at 1e-30 in vacuum) and lost 1.8e-3 in float32 (3e-4 at sigma_t = 1e-6);
-    halves below the cancellation threshold (dual.LINE_CANCEL) now leave all of f to the residual."""
+    vacuum-like media, within 1.5e-4 in float32. The line terms on a half just over LINE_MIN are
+    differences of endpoint values ~ |ln H| (H clamped at 1e-30 in vacuum) and lose 1.8e-3 in float32
+    (3e-4 at sigma_t = 1e-6): halves below the cancellation threshold (dual.LINE_CANCEL) leave all of
+    f to the residual."""
     rng = np.random.default_rng(11)
     n = 100
     base = np.array([42334.0, 89281.0, 61330.0])
@@ -774,20 +699,7 @@ def test_line_terms_in_vacuum_like_media_float32():
         for D in (1e3, 1e4, np.linalg.norm(base)):
             if st * D > 50:   # e^{-2 sigma_t D} below the float32 range: the result underflows to 0
                 continue
-            o = f32(rng.uniform(-1, 1, (n, 3)))
-            P = f32(np.tile(base / np.linalg.norm(base) * D, (n, 1)))
-            lc = (o - P) / np.linalg.norm(o - P, axis=1, keepdims=True)     # light -> camera
-            r = rng.normal(size=(n, 3))
-            r -= np.sum(r * lc, axis=1, keepdims=True) * lc
-            r /= np.linalg.norm(r, axis=1, keepdims=True)
-            tj = np.radians(rng.uniform(0, 8, n))[:, None]
-            ax = f32(lc * np.cos(tj) + r * np.sin(tj))
-            r2 = rng.normal(size=(n, 3))
-            r2 -= np.sum(r2 * lc, axis=1, keepdims=True) * lc
-            r2 /= np.linalg.norm(r2, axis=1, keepdims=True)
-            th = np.radians(rng.uniform(1, 170, n))[:, None]
-            d = lc * np.cos(th) + r2 * np.sin(th)
-            d = f32(d / np.linalg.norm(d, axis=1, keepdims=True))
+            o, P, ax, d = hard_rays.far_spot_rays(n, rng, base, D)   # one stream for all (st, D)
             ss = float(f32(0.8 * st if st else 0.5))
             got = dual.evaluate_numpy(o, d, 0.0, np.inf, P, st, ss, 1e6, spot=(ax, 9.0, 6.0))
             ref = np.array([reference.inscatter(o[i], d[i], 0.0, np.inf, P[i], 1e6, float(f32(st)), ss,
@@ -799,36 +711,18 @@ def test_line_terms_in_vacuum_like_media_float32():
 
 
 def test_spot_apex_grazing_float32_lit_interval():
-    """Issue 8: float32 rays passing within 1e-6..1e-4 x distance of a spot's apex, lights 1 .. 1e4
-    away, hard (45/45) and soft (20/12) edges. The cone crossings are solved relative to the closest
-    point, but the lit interval used to reach the core as float32 ray parameters t ~ distance,
-    rounded by ulp(t) ~ 6e-8 t, i.e. by 6e-8 distance/h in u = (t - t_h)/h: up to 6e-2 at a hard
-    edge. It now travels in double precision (angular.cone_interval(double=True))."""
+    """float32 rays passing within 1e-6..1e-4 x distance of a spot's apex, lights 1 .. 1e4 away, hard
+    (45/45) and soft (20/12) edges: within 1e-3 in float32 and float64. The cone crossings are solved
+    relative to the closest point and the lit interval reaches the core in double precision
+    (angular.cone_interval(double=True)); as float32 ray parameters t ~ distance it would be rounded
+    by ulp(t) ~ 6e-8 t, i.e. by 6e-8 distance/h in u = (t - t_h)/h: up to 6e-2 at a hard edge."""
     rng = np.random.default_rng(808)
     n = 24
     worst = {}
     for cone in ((45.0, 45.0), (20.0, 12.0)):
         for D in (1.0, 1e2, 1e4):
-            k = 10.0 ** rng.uniform(-6, -4, n)              # h / distance
-            h = k * D
-            d = rng.normal(size=(n, 3))
-            d /= np.linalg.norm(d, axis=1, keepdims=True)
-            nn = rng.normal(size=(n, 3))
-            nn -= np.sum(nn * d, axis=1, keepdims=True) * d
-            nn /= np.linalg.norm(nn, axis=1, keepdims=True)
-            P = rng.uniform(-1, 1, (n, 3)) * D
-            X = P - h[:, None] * nn                         # the closest point on the ray
-            o = X - D * d
-            # the axis points at the ray near the closest point (u0 in [-3, 3]), tilted a little
-            u0 = rng.uniform(-3, 3, n)
-            ax = (X + (h * u0)[:, None] * d) - P
-            ax /= np.linalg.norm(ax, axis=1, keepdims=True)
-            ax += rng.normal(size=(n, 3)) * math.radians(5.0)
-            ax /= np.linalg.norm(ax, axis=1, keepdims=True)
-            o, d, P, ax = f32(o), f32(d), f32(P), f32(ax)
-            # finite segments end inside the lit stretch (half the rays), the rest run to infinity
-            t_b = np.where(np.arange(n) % 2 == 0, np.inf, f32(D + h * rng.uniform(-2, 2, n)))
-            st = f32(rng.uniform(0, 2.0 / D, n))
+            # one stream for all (cone, D); finite segments end inside the lit stretch
+            o, d, P, ax, t_b, st = hard_rays.apex_grazing_rays(n, rng, D)
             ss, I = 0.5, 3.0
             ref = np.array([reference.inscatter(o[i], d[i], 0.0, t_b[i], P[i], I, float(st[i]), ss,
                                                 spot=(ax[i], *cone)) for i in range(n)])

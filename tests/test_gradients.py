@@ -160,8 +160,8 @@ ALIGNED_RAY = dict(o=[1.0168262786662374, -1.4567682446941592, 0.263589274161203
 
 
 def test_core_gradients_aligned_light_infinite_segment():
-    """The light 0.5 behind the camera, 1e-4 off the ray line, t_b = inf (the old fallback rule in
-    s = 1/(t - t_h) was off by 1.3e-3 in the primal and 6e-3 in d/d sigma_t here)."""
+    """The light 0.5 behind the camera, 1e-4 off the ray line, t_b = inf (a Gauss rule in
+    s = 1/(t - t_h) is off by 1.3e-3 in the primal and 6e-3 in d/d sigma_t here)."""
     t_h = float(np.dot(np.subtract(ALIGNED_RAY["p"], ALIGNED_RAY["o"]), ALIGNED_RAY["d"]))
     h = float(np.linalg.norm(np.cross(np.subtract(ALIGNED_RAY["p"], ALIGNED_RAY["o"]), ALIGNED_RAY["d"])))
     assert t_h < 0 and h < 1e-3 * abs(t_h)   # behind the camera, next to the ray line

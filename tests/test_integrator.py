@@ -153,7 +153,7 @@ def test_reads_parameters_at_render_time():
 def test_hg_with_g_zero_takes_the_exact_isotropic_path(g):
     """HG at g = 0 is the isotropic phase: same image as the isotropic plugin, bit for bit (the exact
     closed form), also far from the origin with the light behind the camera in a thick medium (a
-    property-test example where the HG residual fit was off by 5e-4)."""
+    property-test example on which the HG residual fit is off by 5e-4)."""
     far = (5000.0, 20.0, -3000.0)
     for origin, light, st in (((0, 0.3, 5), [0.4, 0.2, 0], 0.3),
                               (far, [far[0], far[1] + 0.03, far[2] + 4.2], 2.13)):

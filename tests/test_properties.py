@@ -16,10 +16,10 @@ Properties
 * agreement with the float64 reference (:mod:`mitsuba_airlight.reference`, at the float32-rounded
   inputs, the HG ``g`` included) within the documented bounds: isotropic 1e-4, HG ``|g| <= 0.9``
   2e-4, ``|g| <= 0.99`` 1e-3 (no bound beyond: finiteness only), spot 1e-3 (or the HG bound, if
-  larger). Exclusions (see :func:`excluded`): the reference is not a normal float32 (below 1.18e-38,
-  above 3.4e38 or infinite: the light lies on the closed segment and the integral diverges), or the
-  light is within the core's documented floor of the segment (h < 2 × ``H_EPS`` × distance with
-  ``t_a <= t_h <= t_b``: the core then returns a large finite value by design);
+  larger). Exclusions (:func:`mitsuba_airlight.reference.rays.excluded`): the reference is not a
+  normal float32 (below 1.18e-38, above 3.4e38 or infinite: the light lies on the closed segment and
+  the integral diverges), or the light is within the core's documented floor of the segment (h < 2 ×
+  ``H_EPS`` × distance with ``t_a <= t_h <= t_b``: the core then returns a large finite value by design);
 * with σ_s held fixed, radiance never increases when σ_t grows (up to the documented relative accuracy);
 * symmetric configurations give the same result: mirroring the whole configuration in a coordinate
   plane, permuting the coordinate axes (both exact in floating point), and mirroring the light across
@@ -38,10 +38,8 @@ from hypothesis import HealthCheck, Phase, given, note, settings
 from hypothesis import strategies as st
 
 from mitsuba_airlight.core import angular, dual
-from mitsuba_airlight import reference
-
-FLT_MAX = float(np.finfo(np.float32).max)
-FLT_MIN = float(np.finfo(np.float32).tiny)   # smallest normal float32, 1.18e-38
+from mitsuba_airlight.reference import rays as hard_rays
+from mitsuba_airlight.reference.rays import FLT_MAX, FLT_MIN, case_reference, excluded, geometry, hg_bound
 
 # no shrinking: a failing batch is reported through its worst ray (the assertion message); shrinking a
 # batch of rays through the float64 reference takes many minutes. Minimal examples of the failures
@@ -64,7 +62,8 @@ def core(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g=0.0, spot=None, doubl
 
 
 # ---------------------------------------------------------------------------------------------
-# Strategies: a batch of rays = arrays (float32-representable values)
+# Strategies: a batch of rays = arrays (float32-representable values); the classes and their ranges
+# are those of mitsuba_airlight.reference.rays (mixed_rays, which scripts/fuzz.py draws)
 # ---------------------------------------------------------------------------------------------
 def log_uniform(lo_exp, hi_exp):
     return st.floats(lo_exp, hi_exp).map(lambda e: 10.0 ** e)
@@ -85,47 +84,47 @@ def _perp(d, a):
     return e / np.linalg.norm(e)
 
 
-LIGHT_PLACEMENTS = ("free", "free", "behind", "on_ray", "near_ray", "at_camera", "far")
-
-
 @st.composite
 def ray_case(draw, spot=False):
-    """One ray: camera ``o`` (near the origin or up to 1e5 away), direction, light (anywhere: in front,
-    behind the camera, on the ray line, 10^-8..1 of its distance from it, at the camera, up to 1e5 away),
-    segment [t_a, t_b] (length 0 … inf), medium (σ_t 0 … 1e3, albedo 0 … 1), intensity."""
+    """One ray of the classes of :func:`mitsuba_airlight.reference.rays.mixed_rays` (its constants):
+    camera ``o`` (near the origin or up to 1e5 away), direction, light (one of ``LIGHT_PLACEMENTS``: in
+    front, behind the camera, on the ray line, 10^-8..1 of its distance from it, at the camera, up to 1e5
+    away), segment [t_a, t_b] (length 0 … inf), medium (σ_t 0 … 1e3, albedo 0 … 1), intensity."""
     far_o = draw(st.integers(0, 4)) == 0
-    R = 1e5 if far_o else 10.0
+    R = hard_rays.CAMERA_FAR if far_o else hard_rays.CAMERA_NEAR
     o = np.array(draw(st.tuples(*[st.floats(-R, R)] * 3)))
     d = np.array(draw(unit_vector()))
     n = _perp(d, draw(unit_vector()))
-    mode = draw(st.sampled_from(LIGHT_PLACEMENTS))
-    t_h = draw(st.one_of(st.floats(-30, 60), log_uniform(-3, 5)))
+    mode = draw(st.sampled_from(hard_rays.LIGHT_PLACEMENTS))
+    t_h = draw(st.one_of(st.floats(*hard_rays.T_H_RANGE), log_uniform(*hard_rays.T_H_EXP)))
     if mode == "free":
-        p = o + t_h * d + draw(log_uniform(-3, 2)) * n
+        p = o + t_h * d + draw(log_uniform(*hard_rays.H_FREE_EXP)) * n
     elif mode == "behind":
-        p = o - abs(t_h) * d + draw(log_uniform(-3, 1)) * n
+        p = o - abs(t_h) * d + draw(log_uniform(*hard_rays.H_BEHIND_EXP)) * n
     elif mode == "on_ray":
         p = o + t_h * d
     elif mode == "near_ray":
-        p = o + t_h * d + draw(log_uniform(-8, 0)) * max(abs(t_h), 1e-3) * n
+        p = o + t_h * d + draw(log_uniform(*hard_rays.H_NEAR_EXP)) * max(abs(t_h), 1e-3) * n
     elif mode == "at_camera":
         p = o.copy()
     else:  # far
-        p = o + np.array(draw(st.tuples(*[st.floats(-1e5, 1e5)] * 3)))
-    t_a = draw(st.one_of(st.just(0.0), st.just(0.0), st.floats(0, 30), log_uniform(-6, 5)))
-    length = draw(st.one_of(st.just(0.0), log_uniform(-6, 5), st.just(math.inf), st.just(math.inf)))
+        p = o + np.array(draw(st.tuples(*[st.floats(-hard_rays.FAR_LIGHT, hard_rays.FAR_LIGHT)] * 3)))
+    t_a = draw(st.one_of(st.just(0.0), st.just(0.0), st.floats(*hard_rays.T_A_RANGE),
+                         log_uniform(*hard_rays.T_A_EXP)))
+    length = draw(st.one_of(st.just(0.0), log_uniform(*hard_rays.LENGTH_EXP), st.just(math.inf),
+                            st.just(math.inf)))
     t_a = float(f32(t_a))
     t_b = float(f32(t_a + length))
-    sigma_t = draw(st.one_of(st.just(0.0), log_uniform(-6, 3)))
+    sigma_t = draw(st.one_of(st.just(0.0), log_uniform(*hard_rays.SIGMA_T_EXP)))
     albedo = draw(st.one_of(st.just(1.0), st.floats(0, 1)))
     sigma_s = albedo * (sigma_t if sigma_t > 0 else 0.1)
-    I = draw(log_uniform(-2, 3))
+    I = draw(log_uniform(*hard_rays.INTENSITY_EXP))
     case = dict(o=f32(o), d=np.asarray(d), p=f32(p), t_a=t_a, t_b=t_b, sigma_t=float(f32(sigma_t)),
                 sigma_s=float(f32(sigma_s)), I=float(f32(I)), mode=mode)
     if spot:
         # the axis: toward a point of the ray (often lit), or anywhere
         if draw(st.booleans()):
-            tgt = o + draw(st.floats(0, 40)) * d - p
+            tgt = o + draw(st.floats(0, hard_rays.AXIS_TARGET)) * d - p
             if np.linalg.norm(tgt) < 1e-6:
                 tgt = np.asarray(d)
             ax = tgt / np.linalg.norm(tgt)
@@ -153,59 +152,6 @@ def run_core(cases, g=0.0, cone=None, **kw):
                 spot=spot, **kw)
 
 
-def run_reference(case, g=0.0, cone=None):
-    spot = None if cone is None else (case["axis"], cone[0], cone[1])
-    return reference.inscatter(case["o"], case["d"], case["t_a"], case["t_b"], case["p"], case["I"],
-                               case["sigma_t"], case["sigma_s"], phase=g, spot=spot)
-
-
-def geometry(case):
-    """(t_h, h, distance |p - o|) in float64 of the float32 inputs (as the core computes them)."""
-    dd = np.asarray(f32(case["d"]), float)
-    dd = dd / np.linalg.norm(dd)
-    delta = case["p"] - case["o"]
-    t_h = float(delta @ dd)
-    h = float(np.linalg.norm(delta - t_h * dd))
-    return t_h, h, float(np.linalg.norm(delta))
-
-
-def excluded(case, ref):
-    """Why the float32 result cannot be compared with the reference (None: it can)."""
-    if not math.isfinite(ref) or ref > FLT_MAX:
-        return "reference infinite / above float32 range"
-    if 0.0 < ref < FLT_MIN:
-        # (not excluded, rarely drawn: an HG/spot result within ~1/(2 sigma_s f) of FLT_MIN can also
-        # flush, the closed form's T(t) x term underflowing before sigma_s and f multiply it)
-        return "reference below the float32 normal range"
-    # Segments that subtend a small angle at the light are compared like any other since issue 8
-    # (dual._short_fix: closed form, or a Gauss rule in v where the closed form cancels)
-    if light_to_segment(case) <= 1e-6 * (geometry(case)[2] + 1e-3):
-        return "light within 1e-6 x distance of the segment (h floored by the core)"
-    # Spot rays grazing the apex are compared like any other since issue 8: the lit interval
-    # reaches the core in double precision (angular.cone_interval(double=True); as float32 t ~
-    # distance it was off by ulp(t)/h in u, 2e-2 at a hard edge for h ~ 1e-5 x distance; see
-    # tests/test_dual.py::test_spot_apex_grazing_float32_lit_interval)
-    return None
-
-
-def light_to_segment(case):
-    """Distance from the light to the closed segment (float64 of the float32 inputs)."""
-    t_h, h, _ = geometry(case)
-    t = min(max(t_h, case["t_a"]), case["t_b"])
-    return math.hypot(h, t - t_h) if math.isfinite(t) else h
-
-
-def hg_bound(g):
-    g = abs(g)
-    if g == 0:
-        return 1e-4
-    if g <= 0.9:
-        return 2e-4
-    if g <= 0.99:
-        return 1e-3
-    return None
-
-
 def check_batch(cases, got, g=0.0, cone=None, bound=None):
     """Finite, >= 0, zero-length rays exactly 0, and agreement with the reference within ``bound``.
     Returns the number of rays compared."""
@@ -218,7 +164,7 @@ def check_batch(cases, got, g=0.0, cone=None, bound=None):
         return 0
     worst, compared = (0.0, None, None, None), 0
     for c, v in zip(cases, got):
-        ref = run_reference(c, g, cone)
+        ref = case_reference(c, g, cone)
         if excluded(c, ref):
             continue
         compared += 1
@@ -431,7 +377,7 @@ def _check_integrator(kind, ex, cone=None):
         for ch in range(3):
             sst = float(f32(sigma_t[ch]))
             case = dict(r, sigma_t=sst, sigma_s=float(f32(np.float32(albedo) * np.float32(sst))), I=1.0)
-            ref = run_reference(case, g, cone)
+            ref = case_reference(case, g, cone)
             if excluded(case, ref):
                 continue
             if ref == 0.0:
@@ -561,7 +507,7 @@ def _check_minimal(case, g, bound, cone=None):
     got = run_core([case], g=g, cone=cone)[0]
     assert np.isfinite(got) and got >= 0, got
     if bound != "finite":
-        ref = run_reference(case, g, cone)
+        ref = case_reference(case, g, cone)
         if 0.0 < ref < FLT_MIN:  # subnormal: kernels may flush it (FTZ after mi.render)
             assert got <= FLT_MIN, (got, ref)
             return

@@ -166,7 +166,7 @@ def test_scene_agrees_with_volpath(path):
 
 
 def test_thin_limit_against_float64_reference():
-    """thin.xml at sigma_t = 1e-4 /m (optical depth 1e-3 to the lamp, the H -> 0 limit it used to have):
+    """thin.xml at sigma_t = 1e-4 /m (optical depth 1e-3 to the lamp: the H -> 0 limit):
     volpath would need ~10x the samples of the default thin.xml for the same error, so airlight is
     checked there on pixel-centre rays against ``mitsuba_airlight.reference`` (float64 adaptive
     quadrature, independent of the analytic method) with the golden-ray bound for HG (1e-3)."""

@@ -105,6 +105,30 @@ class AnalyticBase(mi.SamplingIntegrator):
         raise NotImplementedError
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
+        """Radiance along camera rays (Mitsuba's ``SamplingIntegrator.sample``; returns ``(L, True, [])``).
+
+        What ``volpath`` computes with ``max_depth=2``, segment by segment: the ray is followed through
+        null-BSDF medium boundaries; on every stretch between two boundaries the subclass integrates the
+        single-scattered radiance of the medium it lies in (:meth:`segment_radiance`), seen through the
+        transmittance from the camera; the first non-null surface gets direct lighting
+        (:func:`surface_direct`), seen through the same transmittance. ``sampler`` is passed on to
+        ``segment_radiance`` (only the Monte Carlo baseline ``equiangular`` draws from it).
+
+        State, one lane per camera ray:
+
+        * ``ray``: the current ray (the camera ray, spawned again past each null boundary crossed);
+        * ``medium``: the medium the current ray starts in (null: none, nothing scatters);
+        * ``active``: lanes whose walk goes on (the previous stretch ended on a null boundary);
+        * ``L``: the radiance gathered so far; ``T_cam``: the transmittance from the camera to the
+          current ray's origin;
+        * ``surface_si``, ``surface_medium``, ``at_surface``: the first non-null surface hit, the medium
+          in front of it, and whether there is one (lit once, after the walk);
+        * ``n_iter``: stretches followed, 1 + ``max_crossings`` where the scene has null-BSDF or
+          medium-transition shapes, else 1 (the loop is unrolled in Python: one kernel).
+
+        Each stretch: segment in each medium -> camera transmittance -> boundary crossing; after the
+        walk: surface direct lighting.
+        """
         model = self.model(scene)
         # re-validate parameters that params.update() may have changed
         for obj in model.media + model.lights:
@@ -123,30 +147,47 @@ class AnalyticBase(mi.SamplingIntegrator):
         for _ in range(n_iter):
             si = scene.ray_intersect(ray, active)
             t_end = dr.select(si.is_valid(), si.t, dr.inf)
-            for mm in model.media:
-                if not mm.lights:
-                    continue
-                in_m = active & (medium == mi.MediumPtr(mm.medium))
-                Ls = self.segment_radiance(mm, ray.o, ray.d, mi.Float(0.0), t_end,
-                                           ray.wavelengths, in_m, sampler)
-                L[in_m] += T_cam * mi.Spectrum(Ls)
+            # -- segment in each medium: [0, t_end) of the current ray, in the medium it starts in
+            self._add_segment_radiance(model, ray, t_end, medium, active, T_cam, L, sampler)
+            # -- camera transmittance: T_cam *= e^{-sigma_t t_end} (0 past a segment to infinity)
             has_m = active & (medium != None)
             _, st = medium_coefficients(medium, ray.o, ray.wavelengths, has_m)
             T_cam[has_m] *= dr.select(dr.isfinite(t_end), dr.exp(-st * dr.select(dr.isfinite(t_end), t_end, 0.0)), 0.0)
-            valid = active & si.is_valid()
-            bsdf = si.bsdf(ray)
-            passthrough = valid & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
-            hit_surface = valid & ~passthrough
-            surface_si[hit_surface] = si
-            surface_medium[hit_surface] = medium
-            at_surface |= hit_surface
-            transition = passthrough & si.is_medium_transition()
-            medium[transition] = si.target_medium(ray.d)
-            ray[passthrough] = si.spawn_ray(ray.d)
-            active = passthrough
+            # -- boundary crossing: record a non-null surface, or pass a null one (into its medium)
+            active = self._cross_boundary(si, ray, medium, active, surface_si, surface_medium, at_surface)
+        # -- surface direct lighting of the first non-null surface, through the camera transmittance
         L += T_cam * surface_direct(scene, model, surface_si, surface_medium, at_surface,
                                     self.max_crossings if boundaries else 0)
         return L, mi.Bool(True), []
+
+    def _add_segment_radiance(self, model, ray, t_end, medium, active, T_cam, L, sampler):
+        """``L += T_cam * segment_radiance`` (in place) on the lanes whose current ray starts in a
+        medium that has lights."""
+        for mm in model.media:
+            if not mm.lights:
+                continue
+            in_m = active & (medium == mi.MediumPtr(mm.medium))
+            Ls = self.segment_radiance(mm, ray.o, ray.d, mi.Float(0.0), t_end,
+                                       ray.wavelengths, in_m, sampler)
+            L[in_m] += T_cam * mi.Spectrum(Ls)
+
+    @staticmethod
+    def _cross_boundary(si, ray, medium, active, surface_si, surface_medium, at_surface):
+        """At the end of a stretch (in place): a non-null surface hit is recorded in ``surface_si``,
+        ``surface_medium``, ``at_surface``; through a null-BSDF surface the ray is spawned again, in
+        the target medium where the surface is a medium transition. Returns the lanes that go on
+        (those that passed a null surface)."""
+        valid = active & si.is_valid()
+        bsdf = si.bsdf(ray)
+        passthrough = valid & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
+        hit_surface = valid & ~passthrough
+        surface_si[hit_surface] = si
+        surface_medium[hit_surface] = medium
+        at_surface |= hit_surface
+        transition = passthrough & si.is_medium_transition()
+        medium[transition] = si.target_medium(ray.d)
+        ray[passthrough] = si.spawn_ray(ray.d)
+        return passthrough
 
 
 def surface_direct(scene, model, si, medium, active, crossings):

@@ -2,7 +2,8 @@
 
 ``quadrature``: adaptive float64 quadrature of the single-scattering integral (no exponential integral, no
 Dr.Jit, no Mitsuba), with its method and accuracy in its docstring. Tests and ``airlight bench`` compare
-the kernels against it.
+the kernels against it. ``rays``: the named classes of hard random rays (seeded) that tests and scripts
+draw, what a comparison with the reference excludes, and the documented bounds.
 
 May import: NumPy and SciPy only; nothing of the package, so that it stays an independent truth.
 """

@@ -1,0 +1,217 @@
+r"""Volumetric shadows: the parts of a camera-ray segment that a point light reaches past the scene's
+geometry, as a list of lit intervals (the building block of issue 14; not yet used by the integrators).
+
+Along :math:`x(t) = o + t d` on :math:`[t_a, t_b]` with a light at :math:`p`, the lit set is
+:math:`\{t : \text{the segment } x(t) \to p \text{ crosses no occluder}\}`; the dual formulation
+integrates it exactly piece by piece, so what has to be found is where visibility changes.
+
+Method, in the equiangular angle :math:`\theta = \arctan((t - t_h)/h)` (:math:`t_h`, :math:`h`: the
+light's closest approach, :mod:`mitsuba_airlight.core.geometry`), where the integrand's weight
+:math:`dt/r^2 = d\theta/h` is uniform:
+
+1. **Visibility at** :math:`N + 2` **points**: both segment ends (moved inward by
+   :data:`END_INSET` of the angle range, so that a segment ending on a surface does not shadow itself)
+   and :math:`N` stratified points :math:`\theta_k = \theta_a + (k + \xi)\,\Delta\theta / N` with one
+   jitter :math:`\xi \in [0, 1)` per ray from the sampler. One any-hit query per point
+   (``scene.ray_test`` toward the light on a scene of the occluders alone, see :class:`Occluders`).
+2. **Refinement**: in every gap between neighbouring points whose visibility differs, ``refine``
+   bisection steps in :math:`\theta` place the transition to within
+   :math:`\Delta\theta / N / 2^{\text{refine}}` (the midpoint of the last bracket). A feature found at
+   one jittered point only and refined to less than one spacing :math:`s = \Delta\theta/N` is widened
+   to :math:`s` (:func:`_widen_thin`): it is found with probability (its width)/:math:`s`.
+3. **Intervals**: the lit runs between transitions, at most :math:`\lceil (N + 2)/2 \rceil` per ray,
+   as ``(t_in, t_out, lit)`` slots (``lit`` false: an empty slot).
+
+What is exact, and what is not: a shadow (or a gap of light) wider than the spacing :math:`s` always
+contains a point and each of its ends lies in its own gap, so it is exact to the refinement tolerance.
+The width in :math:`\theta` of a shadow is the angle its occluder subtends *at the light*, so
+:math:`s` is to be compared with the angular size of the occluders seen from the lamp. A narrower one
+is missed at some jitters and found at others; widened to :math:`s` when found, its measure in
+:math:`\theta` is estimated without bias (the integral, to first order in the variation of the
+integrand over one spacing), and its error falls as the jitter is averaged over spp. Two changes of
+visibility within one gap cancel unseen, and consecutive thin features (a comb) are kept as refined
+(biased toward the lit side by their detection probability).
+
+Model only what the scene needs: :meth:`Occluders.of` finds the shapes that can cast a shadow (a
+non-null BSDF; null-BSDF medium boundaries never shadow); a scene without any does no visibility work
+at all (one interval: the segment), and per ray the work is masked off where the triangle spanned by
+the light and the segment misses the occluders' bounding box (:meth:`Occluders.may_shadow`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import drjit as dr
+import mitsuba as mi
+
+from mitsuba_airlight.core.geometry import Geometry
+
+#: the segment's end points are tested this fraction of the angle range inside the segment: a segment
+#: ending on a surface would otherwise test visibility from the surface itself
+END_INSET = 1e-4
+#: the shadow query (from the light) stops this fraction of the distance short of the tested point: a
+#: point of the segment on a surface (its end at a hit) is not shadowed by that surface itself
+SHADOW_INSET = 1e-4
+#: default number of stratified visibility points per segment (N) and of bisection steps per change
+DEFAULT_SAMPLES = 8
+DEFAULT_REFINE = 10
+
+
+@dataclass
+class Occluders:
+    """The shapes that can shadow the fog, in a scene of their own (any-hit queries never stop at a
+    null-BSDF boundary), and their bounding box. ``scene`` is None when there are none."""
+    scene: object = None
+    bbox_min: tuple = (0.0, 0.0, 0.0)
+    bbox_max: tuple = (0.0, 0.0, 0.0)
+    names: list = field(default_factory=list)
+
+    @staticmethod
+    def of(scene) -> "Occluders":
+        shapes = [s for s in scene.shapes()
+                  if s.bsdf() is None or not mi.has_flag(s.bsdf().flags(), mi.BSDFFlags.Null)]
+        if not shapes:
+            return Occluders()
+        box = mi.ScalarBoundingBox3f()
+        for s in shapes:
+            box.expand(s.bbox())
+        sub = mi.load_dict({"type": "scene", **{f"occluder_{i}": s for i, s in enumerate(shapes)}})
+        return Occluders(sub, tuple(box.min), tuple(box.max), [s.id() for s in shapes])
+
+    @property
+    def any(self) -> bool:
+        return self.scene is not None
+
+    def may_shadow(self, p, a, b):
+        """Per ray: whether the occluders' bounding box overlaps the bounding box of the triangle
+        (light ``p``, segment ends ``a``, ``b``): false means no occluder can lie between the light
+        and any point of the segment (conservative: true does not mean shadowed)."""
+        lo = dr.minimum(dr.minimum(p, a), b)
+        hi = dr.maximum(dr.maximum(p, a), b)
+        ok = mi.Bool(True)
+        for i in range(3):
+            ok &= (lo[i] <= self.bbox_max[i]) & (hi[i] >= self.bbox_min[i])
+        return ok
+
+    def visible(self, x, p, active=True):
+        """Per lane: the light at ``p`` is seen from ``x`` (no occluder on the segment between).
+        The query runs from the light toward ``x``: the light is near the occluders, while ``x``
+        may be 1e4 distances away (the far end of an infinite segment), where float32 ray-shape
+        intersections lose their accuracy (a sphere seen from 2e4 away reported false hits)."""
+        to = x - p
+        dist = dr.norm(to)
+        ray = mi.Ray3f(p, to / dr.maximum(dist, 1e-30))
+        ray.maxt = dist * (1.0 - SHADOW_INSET)
+        return ~self.scene.ray_test(ray, mi.Bool(active) & (dist > 0))
+
+
+@dataclass
+class LitIntervals:
+    """Up to ``len(t_in)`` lit intervals per ray: slot ``k`` is ``[t_in[k], t_out[k]]`` where
+    ``lit[k]``; ``transitions`` counts the visibility changes found (for tests and statistics)."""
+    t_in: list
+    t_out: list
+    lit: list
+    transitions: object = None
+
+
+def _theta_range(geo, t_a, t_b):
+    th_a = dr.atan2(t_a - geo.t_h, geo.h)
+    th_b = dr.select(dr.isfinite(t_b), dr.atan2(dr.select(dr.isfinite(t_b), t_b, 0.0) - geo.t_h, geo.h),
+                     0.5 * math.pi)
+    return th_a, th_b
+
+
+def _t_of(geo, th):
+    return geo.t_h + geo.h * dr.tan(th)
+
+
+def _points(th_a, th_b, samples, xi):
+    """The angles tested: the inset ends and ``samples`` stratified, jittered points between."""
+    span = th_b - th_a
+    pts = [th_a + END_INSET * span]
+    pts += [th_a + (k + xi) / samples * span for k in range(samples)]
+    pts.append(th_b - END_INSET * span)
+    return pts
+
+
+def _bisect(occ, x_of, p, lo, hi, vis_lo, steps, active):
+    """The angle of the visibility change in [lo, hi] (visible at lo iff ``vis_lo``), to
+    (hi - lo) / 2^steps: the midpoint of the final bracket."""
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        same = occ.visible(x_of(mid), p, active) == vis_lo
+        lo = dr.select(same, mid, lo)
+        hi = dr.select(same, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+def _widen_thin(th_x, change, pts, spacing):
+    """A feature (shadow, or a gap of light) found at one jittered point only, and refined to less than
+    one spacing, is widened to one spacing about its refined middle: it is found with probability
+    (its width / the spacing), so counting it as one spacing estimates its measure in theta without
+    bias (counted as refined, thin shadows came out too light on average by that probability:
+    2/3 of a 0.24 rad shadow at 0.74 rad spacing). Kept inside its neighbouring points, so their
+    visibility stands; consecutive such points (a comb of thin features) are left as refined."""
+    iso = [change[k - 1] & change[k] for k in range(1, len(pts) - 1)]
+    for j, k in enumerate(range(1, len(pts) - 1)):
+        alone = iso[j]
+        if j > 0:
+            alone &= ~iso[j - 1]
+        if j + 1 < len(iso):
+            alone &= ~iso[j + 1]
+        lo, hi = th_x[k - 1], th_x[k]
+        thin = alone & (hi - lo < spacing)
+        mid = 0.5 * (lo + hi)
+        th_x[k - 1] = dr.select(thin, dr.maximum(mid - 0.5 * spacing, pts[k - 1]), lo)
+        th_x[k] = dr.select(thin, dr.minimum(mid + 0.5 * spacing, pts[k + 1]), hi)
+
+
+def _store(t_in, t_out, lit, closes, slot, start, end):
+    """Write the run [start, end] into slot ``slot`` of the lanes where ``closes``."""
+    for k in range(len(t_in)):
+        here = closes & (slot == k)
+        t_in[k] = dr.select(here, start, t_in[k])
+        t_out[k] = dr.select(here, end, t_out[k])
+        lit[k] |= here
+
+
+def lit_intervals(occ: Occluders, o, d, t_a, t_b, p, xi, samples: int = DEFAULT_SAMPLES,
+                  refine: int = DEFAULT_REFINE, active=True) -> LitIntervals:
+    """The lit intervals of the segment [t_a, t_b] of the rays (o, d) for a light at ``p`` (see the
+    module docstring). ``xi``: one jitter in [0, 1) per ray. Without occluders: the segment itself."""
+    active = mi.Bool(active)
+    if not occ.any:
+        return LitIntervals([mi.Float(t_a)], [mi.Float(t_b)], [active & (t_b > t_a)], mi.UInt32(0))
+    geo = Geometry.of(o, d, p)
+    th_a, th_b = _theta_range(geo, t_a, t_b)
+    need = active & occ.may_shadow(p, o + d * dr.select(dr.isfinite(t_a), t_a, 0.0),
+                                   o + d * _t_of(geo, th_b - END_INSET * (th_b - th_a)))
+
+    def x_of(th):
+        return o + d * _t_of(geo, th)
+
+    pts = _points(th_a, th_b, samples, xi)
+    vis = [occ.visible(x_of(th), p, need) | ~need for th in pts]
+    change = [need & (vis[g] != vis[g + 1]) for g in range(len(pts) - 1)]
+    th_x = [_bisect(occ, x_of, p, pts[g], pts[g + 1], vis[g], refine, change[g])
+            for g in range(len(pts) - 1)]
+    _widen_thin(th_x, change, pts, (th_b - th_a) / samples)
+    slots = (len(pts) + 1) // 2
+    t_in = [mi.Float(0.0) for _ in range(slots)]
+    t_out = [mi.Float(0.0) for _ in range(slots)]
+    lit = [mi.Bool(False) for _ in range(slots)]
+    slot = mi.UInt32(0)
+    start = mi.Float(t_a)                  # where the current lit run began (if one is open)
+    changes = mi.UInt32(0)
+    for g in range(len(pts) - 1):
+        t_x = _t_of(geo, th_x[g])
+        closes = change[g] & vis[g]        # a lit run ends at t_x
+        _store(t_in, t_out, lit, closes, slot, start, t_x)
+        start = dr.select(change[g] & ~vis[g], t_x, start)
+        slot += dr.select(closes, 1, 0)
+        changes += dr.select(change[g], 1, 0)
+    _store(t_in, t_out, lit, active & vis[-1], slot, start, mi.Float(t_b))  # the run reaching t_b
+    lit = [x & (hi > lo) for x, lo, hi in zip(lit, t_in, t_out)]
+    return LitIntervals(t_in, t_out, lit, changes)

@@ -560,7 +560,7 @@ def test_spot_short_segment_far_from_the_light():
 
 # ---------------------------------------------------------------------------------------------
 # Narrow segments: the light near the ray *line* off the segment, or far from a short segment
-# (dual._short_fix: closed form, or the Gauss rule in v where the closed form cancels)
+# (dual._finalize: closed form, or the Gauss rule in v where the closed form cancels)
 # ---------------------------------------------------------------------------------------------
 
 def _batch_errors(p, t_a, t_b, sigma_t, g, double):
@@ -596,8 +596,8 @@ def test_light_behind_camera_near_the_ray_line_sweep(g):
 def test_vacuum_light_on_the_ray_line_batch(g):
     """More than 16 lanes (Dr.Jit's LLVM kernels flush subnormals there): vacuum, the light on or
     1e-9 .. 1e-7 of its distance off the ray line, behind the segment start, t_b finite or inf.
-    zeta = 1e-30 (v + i) with v ~ 1e9 lies in special.e1_scaled's float32 failure band (inf; see
-    dual.E1_BAND), where the core takes -gamma - ln zeta instead (dual._S)."""
+    zeta = 1e-30 (v + i) with v ~ 1e9 lay in special.e1_scaled's former float32 failure band (inf),
+    which special._log_arg now rescales (tests/test_special.py::test_e1_scaled_at_the_vacuum_clamp)."""
     n = 40
     p, t_a, t_b = hard_rays.vacuum_on_line_rays(n, seed=5)
     for double in (False, True):
@@ -671,7 +671,7 @@ def test_narrow_segments_are_differentiable():
 
 def test_short_fix_splits_at_spot_beam_edges():
     """A far spot (distance ~1e3) whose beam edge (6 deg, cutoff 9 deg) crosses a narrow segment that
-    takes the aligned Gauss rule of dual._short_fix. The rule is composite, split at the beam edges
+    takes the aligned Gauss rule of dual._gauss_rule_v. The rule is composite, split at the beam edges
     (one 6-point rule across the kink of the falloff is 1.6e-3 off, in float32 and float64 alike)."""
     o = f32([0.8426, 0.6428, -0.5350])
     d = np.array([0.1587, 0.5175, -0.8409])

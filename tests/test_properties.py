@@ -420,10 +420,10 @@ def _one(o, d, p, t_a, t_b, sigma_t, sigma_s, I=1.0):
 
 #: failures the properties found that are fixed now: plain regression tests
 FIXED = {
-    # zero-length segment starting at the light: _short_fix adds weight 0 x f/r^2 with r = 0 -> NaN
+    # zero-length segment starting at the light: _gauss_rule_v adds weight 0 x f/r^2 with r = 0 -> NaN
     "zero_length_at_light": (_one([0, 0, 0], [0, 0, 1], [0, 0, 0], 0.0, 0.0, 1.0, 1.0), 0.0, "finite"),
     "zero_length_at_light_hg": (_one([0, 0, 0], [0, 0, 1], [0, 0, 2], 2.0, 2.0, 1.0, 1.0), 0.5, "finite"),
-    # far from the origin, light at the camera, segment starting 1e-3 past it: _short_fix evaluates
+    # far from the origin, light at the camera, segment starting 1e-3 past it: _gauss_rule_v evaluates
     # x = o + t d in absolute float32 coordinates (rounds to o), r = 0 -> inf
     "far_from_origin_light_at_camera": (_one([1e5, 0, 0], [1, 0, 0], [1e5, 0, 0], 1e-3, 1.0, 0.5, 0.5),
                                         0.0, "finite"),
@@ -467,8 +467,8 @@ FIXED = {
                                          0.0, 1e-4),
     # HG, vacuum, light 1.9e-5 off a segment [0, 1.05e4] it lies beside: 1.16 off in float32 (float64
     # fine). zeta = H (v + i) at t_b has H = 1e-30 (the vacuum clamp) and v = 1.1e9: special.e1_scaled
-    # gives inf for max(|Re|, |Im|) in [2^-70, 2^-63] in float32 (|zeta|^2 flushed). Fixed in dual._S
-    # (-gamma - ln zeta in dual.E1_BAND)
+    # gave inf for max(|Re|, |Im|) in [2^-70, 2^-63] in float32 (|zeta|^2 flushed). Fixed in
+    # special._log_arg (rescaled below 2^-40)
     "hg_vacuum_zeta_in_e1_band": (_one([0, 0, 0], [0, 0, 1], [1.9e-5, 0, 1.755448], 0.0, 10453.009765625,
                                        0.0, 0.1), -0.10055254183289397, 1e-3),
     # spot 20/12 deg, an ordinary geometry (h = 5.9, t_a = 1.34, sigma_t = 1.33): negative radiance

@@ -69,10 +69,15 @@ def bessel_switch(K: int) -> float:
     return max(10.0, (K + 2) ** 2 / 4.0)
 
 
+#: floor of x = H delta in the Bessel moments (x = 0 in vacuum would divide 0 / 0): below it every
+#: moment equals its x -> 0 limit to float rounding (the same clamp as ``dual.H_VACUUM``)
+X_MIN = 1e-30
+
+
 def scaled_sph_bessel_i(x, K: int):
     r""":math:`\tilde\imath_k(x) = e^{-x} i_k(x)` for k = 0..K, x >= 0 (a list of K+1 arrays)."""
     F = type(x)
-    xs = dr.maximum(x, 1e-30)
+    xs = dr.maximum(x, X_MIN)
     # i~_0 = e^{-x} sinh(x)/x = (1 - e^{-y})/y, y = 2x; below y = 1/2 the difference cancels, so
     # use its Taylor series sum_k (-y)^k/(k+1)! (9 terms: truncation < 1e-9 there)
     e2 = dr.exp(-2.0 * xs)
@@ -171,6 +176,9 @@ def spot_falloff(cos_theta, cutoff, beam):
 #: crossings farther than this (in units of h from the closest point) count as none: a ray
 #: (almost) parallel to a cone generator has one root at infinity
 U_MAX = 1e30
+#: floor of the cone quadratic's discriminant under its square root: lanes with rad < 0 (no crossing)
+#: are masked out, but sqrt(0) would give them an infinite derivative and NaN adjoints
+RAD_MIN = 1e-30
 
 
 def _geometry(o, d, p, geo):
@@ -203,7 +211,7 @@ def cone_crossings_u(geo, axis, cos_angle):
     c0 = (B - c) * (B + c)
     rad = dr.fma(A, A, B * B) - c2
     ok = rad >= 0.0
-    sq = dr.abs(c) * dr.sqrt(dr.maximum(rad, 1e-30))
+    sq = dr.abs(c) * dr.sqrt(dr.maximum(rad, RAD_MIN))
     q = b + dr.copysign(sq, b)
     ok1 = ok & (dr.abs(q) < U_MAX * dr.abs(a))
     ok2 = ok & (dr.abs(c0) < U_MAX * dr.abs(q))
@@ -233,7 +241,7 @@ def cone_crossings(o, d, p, axis, cos_angle, geo=None, double=False):
     core's :class:`mitsuba_airlight.core.geometry.Geometry` of the ray and light, is computed if not given:
     ``d`` is normalized there, in double precision). Returns two arrays, NaN where there is no
     crossing (a ray tangent to the cone gives a double root: harmless): of the ray's Float type, or
-    of double precision with ``double`` (breakpoints for :func:`mitsuba_airlight.core.dual.inscatter`,
+    of double precision with ``double`` (kinks for :func:`mitsuba_airlight.core.dual.radiance`,
     which forms v = v(t) in double: a float32 t ~ |p - o| is off by ulp(t)/h in u)."""
     geo = _geometry(o, d, p, geo)
     u1, u2, ok1, ok2 = cone_crossings_u(geo, axis, cos_angle)
@@ -254,7 +262,7 @@ def cone_interval(o, d, p, axis, cos_angle, t_a, t_b, geo=None, double=False):
     from the origin). An end of the segment that is not clipped is returned unchanged.
 
     With ``double`` the ends come back in double precision (t = t_h + h u formed and kept in double),
-    as :func:`mitsuba_airlight.core.dual.inscatter` accepts them: rounded to a float32 t ~ |p - o| they
+    as :func:`mitsuba_airlight.core.dual.radiance` accepts them: rounded to a float32 t ~ |p - o| they
     would be off by ulp(t)/h in u, for a ray grazing the apex a large error at a hard cone edge."""
     geo = _geometry(o, d, p, geo)
     F = type(geo.h)

@@ -56,27 +56,45 @@ bounded :math:`w`, with Gauss–Legendre including the factor :math:`T(t)`; ther
 :class:`angular.Cosine`, with :math:`1 \mp \mu` in closed form in v or w (no cancellation at the
 peaks :math:`\mu \to \pm 1`).
 
+Stages (one function each; :func:`radiance` runs them per lit interval of a
+:class:`~mitsuba_airlight.core.light.LitLight`, whose :class:`~mitsuba_airlight.core.light.FitPlan`
+the model decided in Python): :func:`_halves` (segment geometry: the near and far halves, v and w at
+their ends) → :func:`_peak_breakpoints`, :func:`_kinks_v` (where the residual is split) →
+:func:`_line_min`, :func:`_lines` (the chords of f) and :func:`_endpoint_terms` (the 3 complex E1 as
+:math:`\Delta I_0, \Delta I_1, \Delta J_0, \Delta J_1` with :math:`J_e`) → :func:`_residual_v`,
+:func:`_residual_w` (the residual fit) → :func:`_finalize` (:func:`_cancellation` and
+:func:`_gauss_rule_v`, the fallback where the closed form cancels; zero length, clamps). A constant f
+(``plan.exact``) takes :func:`_exact_isotropic` instead of the middle stages: the line term
+:math:`\Delta I_0` over the whole segment, no split, no fit (the general stages with a constant f
+pay 3 complex E1 and the residual nodes for terms that vanish: 218 ms against 67 ms on 2^20 random
+float32 rays, half of them unbounded, 2 cores: :func:`radiance` with ``FitPlan(exact=True)``
+against ``FitPlan()``), and the same
+:func:`_finalize`.
+
 Hazards handled (each has a named test): :math:`H \to 0` and :math:`\sigma_t = 0` (:math:`\zeta` is
-clamped to :math:`|\zeta| \ge 10^{-30}`, where :math:`\Im S = -\arg(v+i)` is exact to float rounding);
+clamped to :math:`|\zeta| \ge` :data:`H_VACUUM`, where :math:`\Im S = -\arg(v+i)` is exact to float rounding);
 the light on the ray line (:math:`h` is clamped to :data:`H_EPS` times the light's distance: a large
 finite value, never NaN); :math:`t_b=\infty`; short and narrow segments (the difference of nearly
 equal endpoint terms is replaced by a 6-point Gauss rule in v of the plain integrand (one such
 rule per piece between spot beam edges) when
 :math:`t_b - t_a` is below :data:`SHORT` times the distance scale, or when the segment subtends less
 than :data:`ALIGNED` of the angle left beyond it at optical depth below :data:`ALIGNED_DEPTH`; see
-:func:`_short_fix`); lights on the ray line in thick media (every term is scaled by 1/h before its
+:func:`_cancellation`, :func:`_gauss_rule_v`); lights on the ray line in thick media (every term is scaled by 1/h before its
 transmittance factor, so nothing underflows float32 before the result does).
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Callable, List, Optional, Sequence
+from dataclasses import dataclass
+from typing import List, NamedTuple, Sequence
 
 import drjit as dr
 
 from mitsuba_airlight.core import angular
-from mitsuba_airlight.core.geometry import H_EPS, Geometry, _any_perpendicular, _ends, _types  # noqa: F401
+from mitsuba_airlight.core.geometry import (H_EPS, V_MAX, V_MIN, Geometry, _any_perpendicular,  # noqa: F401
+                                            _ends, _types)
+from mitsuba_airlight.core.light import (DEFAULT_DEGREE, G_SPLIT, Angular, Cone, FitPlan,  # noqa: F401
+                                         LightSpec, LitLight, hg_peak_width)
 from mitsuba_airlight.core.special import e1_scaled
 
 #: optical range of the far-half Bessel piece: beyond it (e^{-X_RANGE} of the integrand) the
@@ -88,7 +106,7 @@ V_CAP = 3.0
 SHORT = 1e-3
 #: a segment whose subtended angle at the light (in atan v) is below ALIGNED times the angle left
 #: beyond it to the end of the ray line, atan(1/v_a), is integrated by the Gauss rule in v of
-#: _short_fix: there the closed form's endpoint terms cancel, relative error about eps / ratio.
+#: :func:`_gauss_rule_v`: there the closed form's endpoint terms cancel, relative error about eps / ratio.
 #: Measured on random segments ahead of, behind and across the light (float32, isotropic): closed
 #: form 5e-3 at ratios 1e-3..3e-3, 6e-5 at 3e-3..3e-2, <= 3e-5 above; the rule <= 6e-6 below 3e-2
 #: (float64: closed form 1e-3 below 1e-8, the rule <= 3e-10; HG g = 0.99 across the forward peak 4e-5,
@@ -102,16 +120,12 @@ ALIGNED = 3e-2
 #: sigma_t = 30, t_b = inf: there e^{-sigma_t (t + r)} ~ e^{-2 sigma_t / s}). Unbounded segments
 #: (depth inf) always keep the closed form: a single endpoint term, nothing to cancel
 ALIGNED_DEPTH = 1.0
-#: in this band of max(|Re zeta|, |Im zeta|), S(zeta) = e^zeta E1(zeta) is taken as -gamma - ln(zeta)
-#: (see _S; neglected: |zeta| |ln zeta| < 1e-17 relative to every endpoint difference). Needed in
-#: float32: special.e1_scaled returns inf for max(|Re|, |Im|) in [2^-70, 2^-63] in kernels of more
-#: than 16 lanes (|zeta|^2 is subnormal and flushed in special._log_arg, whose rescaling starts only
-#: below 2^-70); the vacuum clamp H = 1e-30 hits that band at v ~ 1e9..1e11 (a light 1e-9 of its
-#: distance off the ray line, behind the segment start). Only the band: elsewhere e1_scaled's own
-#: arctan (1 ulp) is more accurate than Dr.Jit's float32 atan (12 ulp) used here.
-E1_BAND = (2.0 ** -72, 2.0 ** -62)
-_EULER_GAMMA = 0.57721566490153286
-#: halves shorter than this (in v or w) take no line terms (see inscatter)
+#: the vacuum clamp of the optical distance H = sigma_t h (and of H v in the J_e term): sigma_t = 0
+#: gives zeta = 1e-30 (v + i), where S = -gamma - ln zeta to float rounding and Im S = -arg(v + i)
+#: is exact; e1_scaled is accurate there in float32 kernels of any width (special._log_arg rescales
+#: |zeta| below 2^-40; tests/test_special.py::test_e1_scaled_at_the_vacuum_clamp)
+H_VACUUM = 1e-30
+#: halves shorter than this (in v or w) take no line terms (see _line_min)
 LINE_MIN = 0.1
 #: ... nor halves shorter than sqrt(LINE_CANCEL eps (max(-ln H, 0) + LINE_LN0)) (eps: the float
 #: type's epsilon, H = sigma_t h, the smallest over channels): the line terms are differences of
@@ -126,14 +140,12 @@ LINE_LN0 = 1.5
 LINE_TOL = 1e-5
 #: the "large finite value" returned where the integral diverges (a light exactly on the segment)
 LARGE = 1e30
-#: default degree K of the residual fits: meets the accuracy targets (README, scripts/degree_table.py)
-DEFAULT_DEGREE = 6
 #: Gauss points of the short/aligned fallback rule
 FALLBACK_NODES = 6
-#: HG lobes with |g| above this get a residual breakpoint at their peak
-G_SPLIT = 0.5
-
-Angular = Callable[..., list]
+#: "no kink here" in v (v > 0 on both halves): clipped to a piece's low end, it adds a zero-width piece
+NO_KINK_V = -1.0
+#: "no kink here" in w (w in [-1, 0)): likewise below every far piece
+NO_KINK_W = -2.0
 
 
 @dataclass
@@ -149,27 +161,26 @@ class Medium:
     def channels(self) -> int:
         return len(self.sigma_s)
 
+    def sigma_t_max(self):
+        out = self.sigma_t[0]
+        for st in self.sigma_t[1:]:
+            out = dr.maximum(out, st)
+        return out
+
+    def sigma_t_min(self):
+        out = self.sigma_t[0]
+        for st in self.sigma_t[1:]:
+            out = dr.minimum(out, st)
+        return out
+
 
 # --------------------------------------------------------------------------------------------
 # Endpoint terms
 # --------------------------------------------------------------------------------------------
 
 def _S(C, Hc, v):
-    """S(H(v+i)) = e^zeta E1(zeta): one complex E1 evaluation (v > 0).
-
-    In :data:`E1_BAND` (max(|Re|, |Im|) of zeta) the two-term expansion -gamma - ln(zeta), with
-    ln(zeta) = ln H + ln|v + i| + i arg(v + i), replaces e1_scaled (whose argument is then set to a
-    harmless 1 + i, so that no inf reaches the AD graph of the discarded branch).
-    """
-    mx = Hc * dr.maximum(v, 1.0)
-    tiny = (mx >= E1_BAND[0]) & (mx < E1_BAND[1])
-    S = e1_scaled(C(dr.select(tiny, 1.0, Hc * v), dr.select(tiny, 1.0, Hc)))
-    vs = dr.maximum(v, 1e-30)
-    iv = 1.0 / vs
-    ln_vi = dr.select(vs > 1.0, dr.log(vs) + 0.5 * dr.log(dr.fma(iv, iv, 1.0)),
-                      0.5 * dr.log(dr.fma(vs, vs, 1.0)))
-    S_tiny = C(-_EULER_GAMMA - dr.log(Hc) - ln_vi, -dr.atan(iv))
-    return _pick(tiny, S_tiny, S)
+    """S(H(v+i)) = e^zeta E1(zeta): one complex E1 evaluation (v > 0, Hc >= :data:`H_VACUUM`)."""
+    return e1_scaled(C(Hc * v, Hc))
 
 
 def _T(geo, sigma_t, t, finite=None):
@@ -182,7 +193,7 @@ def _T(geo, sigma_t, t, finite=None):
 
 def _s1(x):
     """s(x) = e^x E1(x) for real x > 0 (the J_e term)."""
-    return e1_scaled(dr.maximum(x, 1e-30))
+    return e1_scaled(dr.maximum(x, H_VACUUM))
 
 
 def _pick(cond, a, b):
@@ -194,200 +205,284 @@ def _pick(cond, a, b):
 # Public entry points
 # --------------------------------------------------------------------------------------------
 
-def inscatter_isotropic(o, d, t_a, t_b, p, medium: Medium, intensity: Sequence):
-    """Exact single scattering for an isotropic phase function and an isotropic point light.
+def radiance(medium: Medium, light: LitLight) -> list:
+    """Single scattering from ``light`` (a :class:`~.light.LitLight`: the light on one ray batch)
+    toward the rays' origins, summed over its lit intervals. A list of Float per channel.
 
-    ``intensity``: list of Float per channel (W/sr). Returns a list of Float per channel.
-    Costs 2 complex E1 per extinction channel (the one at t_b is multiplied by T = 0 when t_b = inf).
-    """
-    geo = Geometry.of(o, d, p)
-    F = type(geo.h)
-    _, C, _ = _types(F)
-    t_a, t_b, t_a64, t_b64 = _ends(geo, t_a, t_b)
-    fin_b = dr.isfinite(t_b64)
-    v_a = geo.v(t_a64)
-    v_b = geo.v(dr.select(fin_b, t_b64, geo.t_h64))
-    # the prefactor sigma_s I / (2 pi h) is applied to Im S before T: for a light on the ray line
-    # (h floored at H_EPS x distance) in a thick medium, T Im S ~ T h / (sigma_t u^2) alone
-    # underflows float32 where the result does not
-    ih = 1.0 / (2.0 * math.pi * geo.h)
-    terms = []
-    for st in medium.sigma_t:
-        Hc = dr.maximum(st * geo.h, 1e-30)
-        terms.append((_T(geo, st, t_b, fin_b), _S(C, Hc, v_b).imag * ih,
-                      _T(geo, st, t_a), _S(C, Hc, v_a).imag * ih))
-    out = []
-    for c, (ss, I) in enumerate(zip(medium.sigma_s, intensity)):
-        T_b, s_b, T_a, s_a = terms[0] if medium.grey else terms[c]
-        k = ss * I
-        out.append(T_b * (s_b * k) - T_a * (s_a * k))
-    return _short_fix(out, geo, t_a64, t_b64, medium,
-                      lambda wl, cos: [I / (4 * math.pi) for I in intensity])
+    Per interval: 3 complex E1 (4 with ``plan.reduced=False``) and 2 real E1 per extinction channel,
+    or, with ``plan.exact`` (f constant), 2 complex E1 (1 where t_b = inf). The ends of an interval may
+    be of the ray's Float type or in double precision (a spot's lit interval: see :func:`_ends`)."""
+    out = None
+    for t_a, t_b in light.intervals:
+        seg = _segment(medium, light, t_a, t_b)
+        out = seg if out is None else [a + b for a, b in zip(out, seg)]
+    return out
+
+
+def _segment(medium: Medium, light: LitLight, t_a, t_b) -> list:
+    """One lit interval [t_a, t_b]: the closed form (:func:`_exact_isotropic` for a constant f, else
+    :func:`_anisotropic`), then :func:`_finalize` (the cancellation fallback, zero length, clamps)."""
+    spec, geo = light.spec, light.geo
+    ends = _ends(geo, t_a, t_b)
+    if spec.plan.exact:
+        # a separate stage, not the general one with a constant f: 3.3x less kernel time (module doc)
+        f0 = spec.angular(*geo.point_v(type(geo.h)(1.0))[2:])     # constant: any point serves
+        closed, kinks_v = _exact_isotropic(geo, ends, medium, f0), []
+    else:
+        kinks_v = _kinks_v(geo, light.kinks)
+        closed = _anisotropic(geo, ends, medium, spec, kinks_v)
+    return _finalize(closed, geo, ends, medium, spec.angular, kinks_v)
+
+
+def inscatter_isotropic(o, d, t_a, t_b, p, medium: Medium, intensity: Sequence):
+    """:func:`radiance` of an isotropic point light of ``intensity`` (list of Float per channel, W/sr)
+    in an isotropic medium, on [t_a, t_b] (exact)."""
+    spec = LightSpec(p, lambda wl, cos: [I * angular.INV_FOURPI for I in intensity], FitPlan(exact=True))
+    return radiance(medium, spec.lit(o, d, [(t_a, t_b)]))
 
 
 def inscatter(o, d, t_a, t_b, p, medium: Medium, angular_fn: Angular, degree: int = None,
-              reduced: bool = True, breakpoints: Optional[Callable] = None,
-              peak_g: Optional[float] = None):
-    """Single scattering for an arbitrary angular function ``f = phase * intensity``.
+              reduced: bool = True, peak_g=None):
+    """:func:`radiance` of a light at ``p`` with angular function ``angular_fn`` (f = phase x
+    intensity, :data:`~.light.Angular`) and no kinks, on [t_a, t_b]; ``peak_g``: the HG asymmetry
+    (float or array), to split the residual at the lobe's peak when ``|g| >`` :data:`G_SPLIT`."""
+    g_py = None
+    if peak_g is not None:
+        g_py = float(dr.detach(peak_g)[0]) if dr.is_array_v(peak_g) else float(peak_g)
+    spec = LightSpec(p, angular_fn, FitPlan.of(g_py, degree, reduced), g=peak_g)
+    return radiance(medium, spec.lit(o, d, [(t_a, t_b)]))
 
-    ``angular_fn(wl, cos)`` returns a list of Float per channel: the phase function value for
-    the cosine ``cos.mu`` (Mitsuba's HG convention: dot(direction to light, d); ``cos`` is an
-    :class:`angular.Cosine`, which also carries ``1 - mu`` and ``1 + mu`` formed without
-    cancellation, for phase functions peaked at mu = ±1 such as :func:`angular.hg`) times the light's
-    radiant intensity toward ``wl`` (unit direction light -> scattering point). It depends on
-    directions only (homogeneous medium, point-like light), which keeps far points (t -> inf)
-    free of overflow. ``breakpoints(geo)`` may return a
-    list of ray parameters t (NaN = none) where ``f`` has kinks (spot cone edges). ``peak_g``:
-    the HG asymmetry, to split the residual at the lobe's peak when ``|g| > G_SPLIT``.
-    Costs 3 complex E1 (4 with ``reduced=False``) and 2 real E1 per extinction channel.
-    ``t_a, t_b`` may be of the ray's Float type or in double precision (a spot's lit interval:
-    see :func:`_ends`); v, the halves and the segment length are formed from the double values.
-    """
-    geo = Geometry.of(o, d, p)
-    F = type(geo.h)
-    _, C, _ = _types(F)
-    K = DEFAULT_DEGREE if degree is None else int(degree)
-    nc = medium.channels()
-    t_a, t_b, t_a64, t_b64 = _ends(geo, t_a, t_b)
+
+# --------------------------------------------------------------------------------------------
+# The stages of one segment
+# --------------------------------------------------------------------------------------------
+
+class _Halves(NamedTuple):
+    """The segment split at the closest point t_h: the near half [t_a, t_n] in v, the far half
+    [t_f, t_b] in w = -1/v (an absent half has length 0). Ends in the ray's Float type (t_*), v at
+    them (v_e: v at a finite t_b; v_b = inf for t_b = inf), w at the far half's ends."""
+    t_a: object
+    t_b: object
+    fin_b: object
+    has_near: object
+    has_far: object
+    t_n: object
+    t_f: object
+    v_a: object
+    v_e: object
+    v_n: object
+    v_f: object
+    v_b: object
+    w_f: object
+    w_b: object
+
+
+def _halves(geo, ends) -> _Halves:
+    """Segment geometry: where [t_a, t_b] lies relative to t_h, and v / w at the half ends (formed from
+    the double-precision ends: a float32 t ~ |p - o| would be off by ulp(t)/h in u)."""
+    t_a, t_b, t_a64, t_b64 = ends
     fin_b = dr.isfinite(t_b64)
-
-    # --- the halves: near [t_a, t_n] in v, far [t_f, t_b] in w (an absent half has length 0) ---
     has_near = t_a64 < geo.t_h64
     has_far = t_b64 > geo.t_h64        # always true for t_b = inf
-    covers_h = has_near & has_far
     t_n = dr.select(has_near, dr.minimum(t_b, geo.t_h), t_a)
     t_f = dr.select(has_far, dr.maximum(t_a, geo.t_h), t_b)
     v_a = geo.v(t_a64)
-    v_e = geo.v(dr.select(fin_b, t_b64, geo.t_h64))   # v at a finite t_b
+    v_e = geo.v(dr.select(fin_b, t_b64, geo.t_h64))
     v_n = dr.select(has_near, dr.select(has_far, 1.0, v_e), v_a)
     v_f = dr.select(has_far, dr.select(has_near, 1.0, v_a), 1.0)
     v_b = dr.select(has_far, dr.select(fin_b, v_e, dr.inf), v_f)
     w_f = -1.0 / v_f
     w_b = dr.select(dr.isfinite(v_b), -1.0 / v_b, 0.0)
+    return _Halves(t_a, t_b, fin_b, has_near, has_far, t_n, t_f, v_a, v_e, v_n, v_f, v_b, w_f, w_b)
 
-    # --- residual breakpoints at the peak of a narrow HG lobe (in v, per half) ---
-    peak_near, peak_far = [], []
-    g_py = None if peak_g is None else float(dr.detach(peak_g)[0] if dr.is_array_v(peak_g) else peak_g)
-    if g_py is not None and abs(g_py) > G_SPLIT:
-        # the lobe's angular width in v (or w); a forward lobe peaks at v -> 0 (near half), a
-        # backward one at w -> 0 (far half, v -> inf). The Python value only chooses how many
-        # breakpoints; their positions come from the array (no kernel recompile when g changes).
-        g_abs = dr.abs(F(dr.detach(peak_g))) if dr.is_array_v(peak_g) else F(abs(g_py))
-        width = (1.0 - g_abs) / (1.0 + g_abs)
-        w_py = (1.0 - abs(g_py)) / (1.0 + abs(g_py))
-        ladder = [k for k in (1.0, 4.0, 16.0, 64.0) if k == 1.0 or k * w_py < 1.0]
-        for k in ladder:
-            if g_py > 0:
-                peak_near.append(k * width + 0.0 * geo.h)
-            else:
-                peak_far.append(1.0 / (k * width) + 0.0 * geo.h)
 
-    # --- f at the half ends (the near line's first node: see below), for the lines l ---
-    # near line l(v) = r0 + r1 v through (v_l, f_l), (v_n, f_n): v_l = v_a, except that for a
-    # forward HG lobe (peaking at v -> 0) v_l is the top of its breakpoint ladder where v_a lies
-    # below it. A line through f_a at the peak would leave a residual of the opposite sign as large
-    # as f_a (the far line avoids the backward peak likewise): float32 line terms and residual then
-    # cancelled to 2e-3 of the result (g = 0.99, a light 5e-5 of its distance beside the ray, H ~ 2e-3).
-    v_l = dr.clip(peak_near[-1], v_a, v_n) if peak_near else v_a
-    f_l = angular_fn(*geo.point_v(v_l)[2:])
-    f_n = angular_fn(*geo.point_v(v_n)[2:])
-    f_f = angular_fn(*geo.point_v(v_f)[2:])
-    f_b_fin = angular_fn(*geo.point_v(dr.select(dr.isfinite(v_b), v_b, 1.0))[2:])
-    f_b_inf = angular_fn(*geo.point_far_end()[2:])
-    f_b = [dr.select(dr.isfinite(v_b), x, y) for x, y in zip(f_b_fin, f_b_inf)]
+def _exact_isotropic(geo, ends, medium: Medium, f0) -> list:
+    r"""The closed form for a constant f = f0 (isotropic phase and light): the line term
+    :math:`2\sigma_s f_0 \Delta I_0` over the whole segment, no split at t_h,
+    :math:`L = \sigma_s I/(2\pi h)\,[T_b \Im S(\zeta_b) - T_a \Im S(\zeta_a)]` (T_b = 0 at t_b = inf).
+    Hazard: the prefactor (with 1/h) is applied to Im S before T: for a light on the ray line (h
+    floored at H_EPS x distance) in a thick medium, T Im S ~ T h / (sigma_t u^2) alone underflows
+    float32 where the result does not."""
+    F = type(geo.h)
+    _, C, _ = _types(F)
+    t_a, t_b, t_a64, t_b64 = ends
+    fin_b = dr.isfinite(t_b64)
+    v_a = geo.v(t_a64)
+    v_b = geo.v(dr.select(fin_b, t_b64, geo.t_h64))
+    ih = 1.0 / geo.h
+    terms = []
+    for st in medium.sigma_t:
+        Hc = dr.maximum(st * geo.h, H_VACUUM)
+        terms.append((_T(geo, st, t_b, fin_b), _S(C, Hc, v_b).imag * ih, _T(geo, st, t_a), _S(C, Hc, v_a).imag * ih))
+    out = []
+    for c, (ss, f) in enumerate(zip(medium.sigma_s, f0)):
+        T_b, s_b, T_a, s_a = terms[0] if medium.grey else terms[c]
+        k = 2.0 * ss * f
+        out.append(T_b * (s_b * k) - T_a * (s_a * k))
+    return out
 
-    # On a half shorter than line_min the line terms would be differences of nearly equal E1 values
-    # (relative error ~ eps (|ln H| + 1.5) |df/f| / length^2): there the residual rule carries all
-    # of f, exactly integrating e^{-Hv} and fitting f/(1+v^2), which is smooth on such a piece.
-    # line_min is LINE_MIN, or longer where that error would exceed LINE_TOL (see LINE_CANCEL: a
-    # float32 vacuum spot 9/6 lost 1.8e-3 on halves just over LINE_MIN). The ln is of H_min (the
-    # line is shared by the channels); the Python test keeps float64 kernels as they were.
-    H_min = medium.sigma_t[0]
-    for st_ in medium.sigma_t[1:]:
-        H_min = dr.minimum(H_min, st_)
-    H_min = dr.maximum(H_min * geo.h, 1e-30)
+
+def _peak_breakpoints(geo, plan: FitPlan, g):
+    """Residual breakpoints (in v) at the peak of a narrow HG lobe: ``(near, far)``, rungs
+    ``k * width`` of :data:`~.light.PEAK_LADDER` (width = (1 - |g|)/(1 + |g|), the lobe's angular
+    width in v or w) on the near half for a forward lobe (peak at v -> 0), ``1/(k * width)`` on the far
+    half for a backward one (w -> 0). ``plan.ladder`` (Python) chooses how many; the positions come
+    from the detached ``g`` array, so a new g within a rung compiles no new kernel."""
+    if not plan.ladder:
+        return [], []
+    F = type(geo.h)
+    width = hg_peak_width(F(dr.detach(g)) if dr.is_array_v(g) else F(float(g)))
+    zero = 0.0 * geo.h                          # the ray batch's width
+    if plan.forward:
+        return [k * width + zero for k in plan.ladder], []
+    return [], [1.0 / (k * width) + zero for k in plan.ladder]
+
+
+def _kinks_v(geo, kinks) -> list:
+    """The kinks of f (ray parameters, possibly in double precision, NaN = none) as v, with
+    :data:`NO_KINK_V` where there is none (v is formed in double either way)."""
+    out = []
+    for t in kinks:
+        ok = dr.isfinite(t)
+        out.append(dr.select(ok, geo.v(dr.select(ok, t, geo.t_h64)), NO_KINK_V))
+    return out
+
+
+def _line_min(geo, medium: Medium):
+    """(line_min, H_min): the shortest half (in v or w) that takes line terms, and the smallest
+    optical distance over channels, H_min = min sigma_t h (>= :data:`H_VACUUM`). Hazard: on a shorter
+    half the line terms are differences of nearly equal E1 values (relative error ~ eps (|ln H| + 1.5)
+    |df/f| / length^2, see :data:`LINE_CANCEL`); there the residual rule carries all of f. The Python
+    test keeps float64 kernels at :data:`LINE_MIN`."""
+    F = type(geo.h)
+    H_min = dr.maximum(medium.sigma_t_min() * geo.h, H_VACUUM)
     eps = 2.0 ** -53 if dr.type_v(F) == dr.VarType.Float64 else 2.0 ** -24
     k_line = LINE_CANCEL * eps / LINE_TOL
-    if k_line * (-math.log(1e-30) + LINE_LN0) > LINE_MIN ** 2:
-        line_min = dr.maximum(LINE_MIN, dr.sqrt(k_line * (dr.maximum(-dr.log(H_min), 0.0) + LINE_LN0)))
-    else:
-        line_min = LINE_MIN
-    dvn = v_n - v_l
-    ok_n = dvn > line_min
-    r1 = [dr.select(ok_n, (fn - fl) / dr.select(ok_n, dvn, 1.0), 0.0) for fl, fn in zip(f_l, f_n)]
-    r0 = [dr.select(ok_n, fl - s * v_l, 0.0) for fl, s in zip(f_l, r1)]
-    # The far half's residual is integrated exactly (in v) on [v_f, v_top] and by Gauss in w
-    # beyond; v_top is where e^{-H_min (v - v_f)} has fallen by e^{-X_RANGE} (or v = V_CAP).
-    v_top = dr.minimum(dr.minimum(v_b, v_f + X_RANGE / H_min), V_CAP * v_f)
+    if k_line * (-math.log(H_VACUUM) + LINE_LN0) > LINE_MIN ** 2:
+        return dr.maximum(LINE_MIN, dr.sqrt(k_line * (dr.maximum(-dr.log(H_min), 0.0) + LINE_LN0))), H_min
+    return LINE_MIN, H_min
+
+
+class _Lines(NamedTuple):
+    """The lines through two values of f per half: near l(v) = r0 + r1 v on [v_l, v_n], far
+    l(w) = s0 + s1 w on [w_f, w_m] (lists per channel; 0 on a half below line_min); v_top, w_T: where
+    the far residual's v piece ends and its w piece starts; R_b: the far residual at w_b."""
+    r0: list
+    r1: list
+    s0: list
+    s1: list
+    v_top: object
+    w_T: object
+    R_b: list
+
+
+def _chord(x0, f0, x1, f1, line_min):
+    """(a, b) of the line a + b x through (x0, f0), (x1, f1) per channel; 0 where x1 - x0 is not
+    above ``line_min`` (see :func:`_line_min`)."""
+    dx = x1 - x0
+    ok = dx > line_min
+    b = [dr.select(ok, (y1 - y0) / dr.select(ok, dx, 1.0), 0.0) for y0, y1 in zip(f0, f1)]
+    a = [dr.select(ok, y0 - s * x0, 0.0) for y0, s in zip(f0, b)]
+    return a, b
+
+
+def _lines(geo, hv: _Halves, f: Angular, peak_near, peak_far, line_min, H_min) -> _Lines:
+    """Closed-form line terms' coefficients: the chord of f on each half, integrated exactly by the
+    I/J terms. Hazard: a chord at or across the peak of a narrow HG lobe leaves a residual of the
+    opposite sign, larger than f (float32 cancellation of line and residual, 2e-3 at g = 0.99 near
+    the ray; a poor degree-6 fit across a backward lobe's flank, 7.5e-4 at g = -0.9, now 7e-6). So
+    the near line starts at v_l = v_a but not below the top of a forward lobe's ladder, and the far
+    line ends at v_m = v_top (where e^{-H_min (v - v_f)} has fallen by e^{-X_RANGE}, or V_CAP v_f),
+    not at v_b, and not beyond the bottom of a backward lobe's ladder."""
+    v_l = dr.clip(peak_near[-1], hv.v_a, hv.v_n) if peak_near else hv.v_a
+    f_l = f(*geo.point_v(v_l)[2:])
+    f_n = f(*geo.point_v(hv.v_n)[2:])
+    f_f = f(*geo.point_v(hv.v_f)[2:])
+    fin = dr.isfinite(hv.v_b)
+    f_b_fin = f(*geo.point_v(dr.select(fin, hv.v_b, 1.0))[2:])
+    f_b_inf = f(*geo.point_far_end()[2:])
+    f_b = [dr.select(fin, x, y) for x, y in zip(f_b_fin, f_b_inf)]
+    r0, r1 = _chord(v_l, f_l, hv.v_n, f_n, line_min)
+    v_top = dr.minimum(dr.minimum(hv.v_b, hv.v_f + X_RANGE / H_min), V_CAP * hv.v_f)
     w_T = -1.0 / v_top
-    # far line l(w) = s0 + s1 w through (w_f, f_f), (w_m, f_m), w_m = -1/v_m: v_m = v_top, not v_b,
-    # where a backward HG lobe peaks (a line through the peak would leave a huge, badly fitted
-    # residual), and for a backward lobe (|g| > G_SPLIT) not beyond the bottom of its breakpoint
-    # ladder either: a chord in w across its rising flank (f ~ |w|^-3) left a residual of the
-    # opposite sign, larger than f, that the degree-6 rule fitted to 1e-3 (g = -0.9, a light behind
-    # the camera, H ~ 4: 7.5e-4 in float64 as well; now 7e-6). No far line where v_f lies above it.
-    v_m = dr.clip(peak_far[-1], v_f, v_top) if peak_far else v_top
+    v_m = dr.clip(peak_far[-1], hv.v_f, v_top) if peak_far else v_top
     w_m = -1.0 / v_m
-    f_m = angular_fn(*geo.point_v(v_m)[2:])
-    dwf = w_m - w_f
-    ok_f = dwf > line_min
-    s1 = [dr.select(ok_f, (fm - ff) / dr.select(ok_f, dwf, 1.0), 0.0) for ff, fm in zip(f_f, f_m)]
-    s0 = [dr.select(ok_f, ff - s * w_f, 0.0) for ff, s in zip(f_f, s1)]
+    f_m = f(*geo.point_v(v_m)[2:])
+    s0, s1 = _chord(hv.w_f, f_f, w_m, f_m, line_min)
+    w_b = hv.w_b
     R_b = [(fb - (a + b * w_b)) / (1.0 + w_b * w_b) for fb, a, b in zip(f_b, s0, s1)]
+    return _Lines(r0, r1, s0, s1, v_top, w_T, R_b)
 
-    # --- breakpoints of the residual pieces (in v, sorted; -1 = none), per half ---
-    bps = []
-    if breakpoints is not None:
-        for tb_ in breakpoints(geo):
-            # t may come in double precision (spot cone edges: a float32 t ~ |p - o| would round
-            # a kink near the apex by ulp(t)/h in u); v is formed in double either way
-            ok = dr.isfinite(tb_)
-            bps.append(dr.select(ok, geo.v(dr.select(ok, tb_, geo.t_h64)), -1.0))
-    bps_edges = list(bps)             # the kinks of f itself (spot edges), for _short_fix
-    bps_near, bps_far = _sort(bps + peak_near), _sort(bps + peak_far)
 
-    # every term is scaled by 1/h before its T factor (see inscatter_isotropic: no float32 underflow
-    # of T x (something ~ h) for lights on the ray line)
+class _Ends(NamedTuple):
+    """The closed-form terms of one extinction channel: the seed's Delta I0, I1, J0, J1 (J1 with J_e),
+    each already times 1/h, and T(t_b), s(H v_b) for the far residual's exact end piece."""
+    dI0: object
+    dI1: object
+    dJ0: object
+    dJ1: object
+    T_b: object
+    je_b: object
+
+
+def _endpoint_terms(geo, hv: _Halves, st, ih, reduced: bool) -> _Ends:
+    """The 3 complex E1 (at v_a, at the shared closest point v = 1 / w = -1, at v(t_b); 4 with
+    ``reduced=False``, the far half evaluating Ei at w_h itself) and 2 real E1 of one channel, as the
+    differences I0..Je over the halves. Hazards: every term carries its own T (no over/underflow for
+    lights behind the camera, thick media, t_b = inf) and is scaled by ``ih`` = 1/h before T (no
+    float32 underflow of T x (something ~ h) for lights on the ray line); H >= :data:`H_VACUUM`."""
+    _, C, _ = _types(type(geo.h))
+    Hc = dr.maximum(st * geo.h, H_VACUUM)
+    S_a = _S(C, Hc, hv.v_a)
+    S_h = _S(C, Hc, type(geo.h)(1.0))
+    S_e = _S(C, Hc, hv.v_e)
+    S_hf = S_h if reduced else dr.conj(e1_scaled(dr.conj(C(Hc, Hc))))
+    S_n = _pick(hv.has_far, S_h, S_e)
+    S_f = _pick(hv.has_near, S_hf, S_a)
+    T_a = _T(geo, st, hv.t_a)
+    T_n = _T(geo, st, hv.t_n)
+    T_f = _T(geo, st, hv.t_f)
+    T_b = _T(geo, st, hv.t_b, hv.fin_b)
+    je_f = _s1(Hc * hv.v_f)
+    je_b = _s1(Hc * dr.select(dr.isfinite(hv.v_b), hv.v_b, 1.0))
+    near, far = hv.has_near, hv.has_far
+    dI0 = dr.select(near, T_n * (S_n.imag * ih) - T_a * (S_a.imag * ih), 0.0)
+    dI1 = dr.select(near, T_a * (S_a.real * ih) - T_n * (S_n.real * ih), 0.0)
+    dJ0 = dr.select(far, T_b * (S_e.imag * ih) - T_f * (S_f.imag * ih), 0.0)
+    dJ1 = dr.select(far, T_b * ((je_b - S_e.real) * ih) - T_f * ((je_f - S_f.real) * ih), 0.0)
+    return _Ends(dI0, dI1, dJ0, dJ1, T_b, je_b)
+
+
+def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
+    """The closed form for any f: per channel 2 sigma_s (line terms + residuals). The line terms
+    (:func:`_lines`, :func:`_endpoint_terms`) integrate the chords exactly; the residual
+    (f - l)/(1+v^2) is integrated by the exact exponential product rule on pieces split at the kinks
+    of f and the HG peak's breakpoints (no extra E1): near half in v (:func:`_residual_v`), far half in
+    v up to v_top and beyond in w (:func:`_residual_w`)."""
+    F = type(geo.h)
+    f, plan, nc = spec.angular, spec.plan, medium.channels()
+    hv = _halves(geo, ends)
+    peak_near, peak_far = _peak_breakpoints(geo, plan, spec.g)
+    line_min, H_min = _line_min(geo, medium)
+    ln = _lines(geo, hv, f, peak_near, peak_far, line_min, H_min)
+    bps_near, bps_far = _sort(kinks_v + peak_near), _sort(kinks_v + peak_far)
     ih = 1.0 / geo.h
+    K = plan.degree
     out = [F(0.0) for _ in range(nc)]
     for gi, st in enumerate(medium.sigma_t):
         H = st * geo.h
-        Hc = dr.maximum(H, 1e-30)
-        # the 3 complex E1: at v_a, at the shared closest point v = 1 (w = -1), at v(t_b)
-        S_a = _S(C, Hc, v_a)
-        S_h = _S(C, Hc, F(1.0))
-        S_e = _S(C, Hc, v_e)
-        # original (unreduced) method: the far half evaluates Ei at w_h itself, as Ei(H/w_h + iH)
-        S_hf = S_h if reduced else dr.conj(e1_scaled(dr.conj(C(Hc, Hc))))
-        S_n = _pick(has_far, S_h, S_e)
-        S_f = _pick(has_near, S_hf, S_a)
-        T_a = _T(geo, st, t_a)
-        T_n = _T(geo, st, t_n)
-        T_f = _T(geo, st, t_f)
-        T_b = _T(geo, st, t_b, fin_b)
-        # the real pair for J_e: s(H v_f), s(H v_b)
-        je_f = _s1(Hc * v_f)
-        je_b = _s1(Hc * dr.select(dr.isfinite(v_b), v_b, 1.0))
-
-        dI0 = dr.select(has_near, T_n * (S_n.imag * ih) - T_a * (S_a.imag * ih), 0.0)
-        dI1 = dr.select(has_near, T_a * (S_a.real * ih) - T_n * (S_n.real * ih), 0.0)
-        dJ0 = dr.select(has_far, T_b * (S_e.imag * ih) - T_f * (S_f.imag * ih), 0.0)
-        dJ1 = dr.select(has_far, T_b * ((je_b - S_e.real) * ih) - T_f * ((je_f - S_f.real) * ih), 0.0)
-
-        near_res = _residual_v(geo, st, H, angular_fn, K, v_a, v_n, bps_near,
-                               lambda v, c: r0[c] + r1[c] * v, nc, ih)
-        far_res_v = _residual_v(geo, st, H, angular_fn, K, v_f, v_top, bps_far,
-                                lambda v, c: s0[c] - s1[c] / v, nc, ih)
-        far_res_w = _residual_w(geo, st, H, angular_fn, K, w_T, w_b, bps_far,
-                                lambda w, c: s0[c] + s1[c] * w, R_b, T_b, je_b, nc, ih)
+        e = _endpoint_terms(geo, hv, st, ih, plan.reduced)
+        near = _residual_v(geo, st, H, f, K, hv.v_a, hv.v_n, bps_near,
+                           lambda v, c: ln.r0[c] + ln.r1[c] * v, nc, ih)
+        far_v = _residual_v(geo, st, H, f, K, hv.v_f, ln.v_top, bps_far,
+                            lambda v, c: ln.s0[c] - ln.s1[c] / v, nc, ih)
+        far_w = _residual_w(geo, st, H, f, K, ln.w_T, hv.w_b, bps_far,
+                            lambda w, c: ln.s0[c] + ln.s1[c] * w, ln.R_b, e.T_b, e.je_b, nc, ih)
         for c in (range(nc) if medium.grey else [gi]):
-            lin = r0[c] * dI0 + r1[c] * dI1 + s0[c] * dJ0 + s1[c] * dJ1
-            resid = dr.select(has_near, near_res[c], 0.0) \
-                + dr.select(has_far, far_res_v[c] + far_res_w[c], 0.0)
+            lin = ln.r0[c] * e.dI0 + ln.r1[c] * e.dI1 + ln.s0[c] * e.dJ0 + ln.s1[c] * e.dJ1
+            resid = dr.select(hv.has_near, near[c], 0.0) + dr.select(hv.has_far, far_v[c] + far_w[c], 0.0)
             out[c] = 2.0 * medium.sigma_s[c] * (lin + resid)
-    return _short_fix(out, geo, t_a64, t_b64, medium, angular_fn, bps_edges or None)
-
-
+    return out
 # --------------------------------------------------------------------------------------------
 # Residual integration
 # --------------------------------------------------------------------------------------------
@@ -427,7 +522,7 @@ def _residual_w(geo, sigma_t, H, angular_fn, K, w_lo, w_hi, bps, line, R_b, T_b,
     rule only sees R - R_b, which vanishes where the step is. Every term is times ``ih``, applied
     before T."""
     F = type(geo.h)
-    bw = [dr.select(b > 0, -1.0 / dr.maximum(b, 1e-30), -2.0) for b in bps]
+    bw = [dr.select(b > 0, -1.0 / dr.maximum(b, V_MIN), NO_KINK_W) for b in bps]
     edges = [w_lo] + [dr.clip(b, w_lo, w_hi) for b in bw] + [w_hi]
     tau, wts = angular.gauss_legendre(K + 1)
     out = [F(0.0) for _ in range(nc)]
@@ -437,7 +532,7 @@ def _residual_w(geo, sigma_t, H, angular_fn, K, w_lo, w_hi, bps, line, R_b, T_b,
         delta = 0.5 * (hi - lo)
         c = 0.5 * (hi + lo)
         for tj, wj in zip(tau, wts):
-            w = dr.minimum(dr.fma(delta, float(tj), c), -1e-30)
+            w = dr.minimum(dr.fma(delta, float(tj), c), -V_MIN)
             t, xpos, wl, cos = geo.point_w(w)
             T = dr.exp(-sigma_t * (t + geo.r(t)))
             fv = angular_fn(wl, cos)
@@ -448,8 +543,8 @@ def _residual_w(geo, sigma_t, H, angular_fn, K, w_lo, w_hi, bps, line, R_b, T_b,
                     R = R - R_b[ch]
                 out[ch] += dr.select(delta > 0, ((float(wj) * delta * ih) * R) * T, 0.0)
         if last:
-            Hc = dr.maximum(H, 1e-30)
-            v_lo = -1.0 / dr.minimum(lo, -1e-30)
+            Hc = dr.maximum(H, H_VACUUM)
+            v_lo = -1.0 / dr.minimum(lo, -V_MIN)
             T_lo = dr.exp(-sigma_t * (geo.point_w(lo)[0] + geo.r(geo.point_w(lo)[0])))
             B0 = T_b * ((w_hi + Hc * s_b) * ih) - T_lo * ((lo + Hc * _s1(Hc * v_lo)) * ih)
             for ch in range(nc):
@@ -481,125 +576,120 @@ def _r_plus_dt(dt, r, h):
     return dr.select(dt < 0, h * (h / (r - dt)), r + dt)
 
 
-def _short_fix(out, geo, t_a, t_b, medium, angular_fn, bps=None):
-    r"""Where the endpoint differences cancel catastrophically, use a Gauss rule instead.
 
-    * ``short``: a segment shorter than :data:`SHORT` times its distance scale.
+# --------------------------------------------------------------------------------------------
+# Where the closed form cancels: the Gauss rule in v, and the final clamps
+# --------------------------------------------------------------------------------------------
+
+class _Fallback(NamedTuple):
+    """Which lanes take the Gauss rule in v (``use``), its width ``DV`` = v_b - v_a there (0
+    elsewhere), v_a, t + r at t_a (``P_a``) and the zero-length lanes (``empty``)."""
+    use: object
+    DV: object
+    v_a: object
+    P_a: object
+    empty: object
+
+
+def _cancellation(geo, ends, medium: Medium) -> _Fallback:
+    r"""Where the closed form's endpoint differences cancel catastrophically:
+
+    * ``short``: a segment shorter than :data:`SHORT` times its distance scale;
     * ``aligned`` (narrow): the segment subtends less than :data:`ALIGNED` times the angle left
-      beyond it to the end of the ray line, both in atan v (the light near the ray *line*, ahead of
-      or behind the segment, or far from a short segment). Every endpoint term of the closed form is
-      then about :math:`-\arg(v+i)` and their difference, the subtended angle, is lost to rounding
-      (relative error ~ eps / ratio). Only while the optical depth across the segment,
-      :math:`\sigma_t [(t + r)(t_b) - (t + r)(t_a)] = \sigma_t h (v_b - v_a)`, is below
-      :data:`ALIGNED_DEPTH`: beyond it :math:`T(t_b)/T(t_a) < e^{-1}` and the closed form does not
-      cancel (unbounded segments never take this rule).
+      beyond it to the end of the ray line, both in atan v (the light near the ray *line*, ahead of or
+      behind the segment, or far from a short segment), while its optical depth
+      :math:`\sigma_t h (v_b - v_a)` is below :data:`ALIGNED_DEPTH` (beyond it T(t_b)/T(t_a) < e^{-1}:
+      no cancellation; unbounded segments never take the rule).
 
-    The rule is Gauss–Legendre in v itself, :math:`\int = (2/h)\,T(t_a) \int_{v_a}^{v_b}
-    e^{-H(v - v_a)} f(v)/(1+v^2)\,dv`: the exponential is a plain exponential of depth below 1, and
-    on such a segment v_b / v_a - 1 is below about :data:`ALIGNED` for v >= 1 and v_b - v_a below
-    0.1 for v <= 1, so :math:`f/(1+v^2)` is smooth there (the earlier variable s = 1/|t - t_h| saw
-    :math:`e^{-2\sigma_t/s}` on the far side and a weight 1/(1 + h^2 s^2) that is not polynomial-like
-    where the segment reaches the closest point). Precision: the increment
-    :math:`v_b - v_a = (t_b - t_a)(q_a + q_b)/((r_a + r_b) h)` (q = r + t - t_h = h v) comes from the
-    exact segment length and double-precision ends, not from a difference of nearly equal v; the
-    exponent is :math:`\sigma_t h (v - v_a)` relative to T(t_a), and T(t_a) is applied in two halves
-    after the sum: float32 keeps full relative precision however short the segment, however far
-    from the origin, and down to results near the float32 range limit. Cost: the same 6 nodes
-    (:data:`FALLBACK_NODES`) as before, for both rules.
-
-    ``t_a, t_b``: the segment ends in double precision (:func:`_ends`): the length and t - t_h at
-    the ends are formed from them before rounding to the ray's Float type.
-
-    ``bps``: the kinks of f in v (spot beam edges; -1 = none), or None. The rule is then composite,
-    split at the kinks inside (v_a, v_b) (a 6-point rule across a kink of the spot falloff was 1.6e-3
-    off, float32 and float64 alike): one more piece of 6 nodes per breakpoint, paid by spot kernels
-    only. The piece edges are clipped to [0, v_b - v_a] in x = v - v_a, so a lane without interior
-    kinks has zero-width pieces (adding exactly 0) and one piece that is today's rule, bit for bit.
-    """
+    Precision: :math:`v_b - v_a = (t_b - t_a)(q_a + q_b)/((r_a + r_b) h)` (q = r + t - t_h = h v) comes
+    from the exact length and double-precision ends, not from a difference of nearly equal v. Lanes
+    that keep the closed form get DV = 0: every value stays finite in the discarded branch, which
+    reverse-mode AD would otherwise turn into NaN gradients."""
     F = type(geo.h)
     h = geo.h
-    T64 = type(geo.t_h64)
-    t_a, t_b = T64(t_a), T64(t_b)
+    _, _, t_a, t_b = ends
     fin_b = dr.isfinite(t_b)
-    # the length and t - t_h at the ends, formed in double (as Geometry.r); t_a stands in for an
-    # infinite t_b
-    length64 = t_b - t_a
+    length64 = t_b - t_a                 # formed in double (as Geometry.r); t_a stands in for inf
     length = F(length64)
     dt_a = F(t_a - geo.t_h64)
     dt_b = F(dr.select(fin_b, t_b, t_a) - geo.t_h64)
-    scale = dr.abs(dt_a) + h
-    short = fin_b & (length < SHORT * scale)
+    short = fin_b & (length < SHORT * (dr.abs(dt_a) + h))
     len_fin = dr.select(fin_b, length, 0.0)
     r_a, r_b = _hypot(dt_a, h), _hypot(dt_b, h)
     q_a, q_b = _r_plus_dt(dt_a, r_a, h), _r_plus_dt(dt_b, r_b, h)
     v_a = geo.v(t_a)
-    # v_b - v_a >= 0 (v grows along the ray); for absurd lengths the product may overflow, but no
-    # inf is then divided (its AD adjoint would be 0 x inf = NaN even where dv is not used)
+    # v_b - v_a >= 0; for absurd lengths the product may overflow, but no inf is then divided
     dv = len_fin * (((q_a + q_b) / (r_a + r_b)) / h)
-    # the angle subtended, atan(v_b) - atan(v_a) (formed without cancellation at large v), against
-    # the angle left to the end of the ray line, atan(1/v_a) = pi/2 - atan(v_a)
-    # (dv / (1 + v_a v_b), the product formed without overflow for v up to 1e30)
+    # atan(v_b) - atan(v_a) without cancellation at large v, against atan(1/v_a) = pi/2 - atan(v_a)
+    # (dv / (1 + v_a v_b), the product formed without overflow for v up to V_MAX)
     iv_a = 1.0 / v_a
     rest = dr.atan(iv_a)
     tan_span = dr.select(v_a > 1.0, (dv * iv_a) / (iv_a + (v_a + dv)), dv / dr.fma(v_a, v_a + dv, 1.0))
     span = dr.select(fin_b, dr.atan(tan_span), rest)
-    sig_max = medium.sigma_t[0]
-    for st_ in medium.sigma_t[1:]:
-        sig_max = dr.maximum(sig_max, st_)
-    depth = dr.select(fin_b, sig_max * (h * dv), dr.inf)
+    depth = dr.select(fin_b, medium.sigma_t_max() * (h * dv), dr.inf)
     aligned = ~short & (span < ALIGNED * rest) & (depth < ALIGNED_DEPTH)
     use = short | aligned
-    # lanes that keep the closed form get a zero-width rule at v_a: every value stays finite even
-    # in the discarded branch, which reverse-mode AD would otherwise turn into NaN gradients
-    DV = dr.select(use, dv, 0.0)
-    # piece edges in x = v - v_a, sorted, clipped to [0, DV] (NaN or absent -> 0)
+    return _Fallback(use, dr.select(use, dv, 0.0), v_a, F(t_a) + r_a, ~(length64 > 0))
+
+
+def _gauss_rule_v(geo, fb: _Fallback, f: Angular, kinks_v, medium: Medium) -> list:
+    r"""The fallback rule: Gauss–Legendre (:data:`FALLBACK_NODES`) in v itself of
+    :math:`(2/h) \int_{v_a}^{v_b} e^{-H(v - v_a)} f(v)/(1+v^2)\,dv` (times T(t_a), applied by
+    :func:`_finalize`), composite at the kinks of f inside (v_a, v_b): a 6-point rule across a kink of
+    the spot falloff was 1.6e-3 off. Piece edges in x = v - v_a are clipped to [0, DV], so a lane
+    without interior kinks has zero-width pieces (adding exactly 0). The exponent is sigma_t h x,
+    relative to T(t_a): full float32 precision however short the segment, however far from the origin."""
+    F, h = type(geo.h), geo.h
+    v_a, DV = fb.v_a, fb.DV
     edges = [F(0.0)]
-    if bps:
+    if kinks_v:
         xs = []
-        for b in bps:
+        for b in kinks_v:
             xb = b - v_a
             xs.append(dr.select(xb > 0.0, dr.minimum(xb, DV), 0.0))
         edges += _sort(xs)
     edges.append(DV)
     tau, wts = angular.gauss_legendre(FALLBACK_NODES)
-    acc = [F(0.0) for _ in out]
+    acc = [F(0.0) for _ in medium.sigma_s]
     for lo, hi in zip(edges[:-1], edges[1:]):
         width = hi - lo
         for tj, wj in zip(tau, wts):
             x = dr.fma(0.5 * (1.0 + float(tj)), width, lo)     # v - v_a at the node
-            v = dr.clip(v_a + x, 1e-30, 1e30)
+            v = dr.clip(v_a + x, V_MIN, V_MAX)
             iv = 1.0 / v
             den = v + iv
             s_ = (v - iv) / den                                  # u/sqrt(1+u^2) = (v^2-1)/(v^2+1)
             c_ = 2.0 / den                                       # 1/sqrt(1+u^2) = 2v/(1+v^2)
             wl = s_ * geo.d - c_ * geo.n                         # direction light -> x(t)
             # mu = -s_; 1 - mu = 2v^2/(1+v^2) = c_ v, 1 + mu = 2/(1+v^2) = c_/v (as Geometry.point_v)
-            fv = angular_fn(wl, angular.Cosine(-s_, c_ * v, c_ * iv))
+            fv = f(wl, angular.Cosine(-s_, c_ * v, c_ * iv))
             # dt/r^2 = (2/h) dv/(1+v^2), 1/(1+v^2) = c_/(2v); half-width width/2
             weight = float(wj) * (width / h) * (0.5 * c_ * iv)
             hx = h * x                                           # (t + r) - (t_a + r_a)
-            for c in range(len(out)):
+            for c in range(len(acc)):
                 st = medium.sigma_t[0 if medium.grey else c]
                 acc[c] = dr.fma(weight * fv[c], dr.exp(-st * hx), acc[c])
-    # A zero-length segment scatters nothing; radiance is never negative (a light exactly on the
-    # segment, where the integral diverges, gives a large finite value or, if rounding drove the
-    # closed form below zero, 0 — documented in the README's accuracy table).
-    empty = ~(length64 > 0)
-    P_a = F(t_a) + r_a                                       # t + r at t_a
+    return acc
+
+
+def _finalize(closed, geo, ends, medium: Medium, f: Angular, kinks_v) -> list:
+    """Both entry points end here: the closed form, or the Gauss rule in v where it cancels
+    (:func:`_cancellation`, :func:`_gauss_rule_v`), then the clamps. A zero-length segment scatters
+    exactly 0; radiance is never negative; non-finite values (only where the integral diverges, a
+    light on the segment, or where a flushed denormal divides) and values above :data:`LARGE` become
+    LARGE, the documented large finite value."""
+    fb = _cancellation(geo, ends, medium)
+    acc = _gauss_rule_v(geo, fb, f, kinks_v, medium)
     res = []
-    for c, (a, o) in enumerate(zip(acc, out)):
+    for c, (a, o) in enumerate(zip(acc, closed)):
         st = medium.sigma_t[0 if medium.grey else c]
         # T(t_a) applied in two halves: T alone may be below the float32 range (e^{-87}) while
         # T x acc is not (acc ~ span / h is large for a light near the ray line)
-        T_half = dr.exp(-0.5 * st * P_a)
-        v = dr.select(use, (T_half * (medium.sigma_s[c] * a)) * T_half, o)
-        # non-finite only where the integral diverges (light on the segment) or a flushed
-        # denormal divides: report the documented large finite value
+        T_half = dr.exp(-0.5 * st * fb.P_a)
+        v = dr.select(fb.use, (T_half * (medium.sigma_s[c] * a)) * T_half, o)
         v = dr.select(dr.isfinite(v), dr.maximum(v, 0.0), LARGE)
-        res.append(dr.select(empty, 0.0, dr.minimum(v, LARGE)))
+        res.append(dr.select(fb.empty, 0.0, dr.minimum(v, LARGE)))
     return res
-
-
 # --------------------------------------------------------------------------------------------
 # A numpy front end (tests, benchmarks, the float64 path)
 # --------------------------------------------------------------------------------------------
@@ -645,33 +735,27 @@ def evaluate_numpy(o, d, t_a, t_b, p, sigma_t, sigma_s, intensity, g: float = 0.
     O, D, P = vec(o), vec(d), vec(p)
     med = Medium([arr(sigma_t)], [arr(sigma_s)])
     I = arr(intensity)
+    ta, tb = arr(t_a), arr(t_b)
     if g == 0.0 and spot is None and isotropic_path:
-        L = inscatter_isotropic(O, D, arr(t_a), arr(t_b), P, med, [I])[0]
-    else:
+        return np.asarray(inscatter_isotropic(O, D, ta, tb, P, med, [I])[0].numpy(), dtype=float)
+    G = dr.opaque(F, float(g))  # an opaque g: one kernel for every g (the split is Python-level)
+    cutoff = beam = None
+    if spot is not None:
+        axis, cut_deg, beam_deg = spot
+        AX = dr.normalize(vec(np.asarray(axis, dtype=float)))  # as LightModel.spot_axis
+        cut, bm = math.radians(cut_deg), math.radians(beam_deg)
+        cutoff = Cone(AX, math.cos(cut))
+        beam = Cone(AX, math.cos(bm)) if bm < cut else None
+
+    def fn(wl, cos):
+        val = angular.hg(cos, G) * I
         if spot is not None:
-            axis, cutoff, beam = spot
-            AX = dr.normalize(vec(np.asarray(axis, dtype=float)))  # as LightModel.spot_axis
-            cut, bm = math.radians(cutoff), math.radians(beam)
+            val = val * angular.spot_falloff(dr.dot(wl, AX), cut, bm)
+        return [val]
 
-        G = dr.opaque(F, float(g))  # an opaque g: one kernel for every g (the split is Python-level)
-
-        def fn(wl, cos):
-            val = angular.hg(cos, G) * I
-            if spot is not None:
-                val = val * angular.spot_falloff(dr.dot(wl, AX), cut, bm)
-            return [val]
-
-        bp, ta, tb = None, arr(t_a), arr(t_b)
-        if spot is not None:
-            # the lit part of the segment (the cutoff cone), then the beam edges as breakpoints,
-            # both solved relative to the light's closest point on the ray (the core's Geometry:
-            # inscatter's own is the same trace, shared by Dr.Jit's value numbering)
-            geo0 = Geometry.of(O, D, P)
-            # (in double precision: float32 ends t ~ |p - o| would be off by ulp(t)/h in u)
-            ta, tb = angular.cone_interval(O, D, P, AX, math.cos(cut), ta, tb, geo=geo0, double=True)
-            if bm < cut:
-                bp = lambda geo: angular.cone_crossings(O, D, P, AX, math.cos(bm), geo=geo,  # noqa: E731
-                                                        double=True)
-        L = inscatter(O, D, ta, tb, P, med, fn, degree=degree, reduced=reduced,
-                      breakpoints=bp, peak_g=G if g != 0.0 else None)[0]
+    spec = LightSpec(P, fn, FitPlan.of(float(g) if g != 0.0 else None, degree, reduced), g=G,
+                     cutoff=cutoff, beam=beam)
+    geo = spec.geometry(O, D)
+    # a spot's lit part of the segment, solved relative to the closest point, in double precision
+    L = radiance(med, spec.lit(O, D, [spec.lit_interval(geo, ta, tb)], geo))[0]
     return np.asarray(L.numpy(), dtype=float)

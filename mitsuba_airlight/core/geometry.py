@@ -7,7 +7,8 @@ parameter of the closest point), :math:`h` (the light's distance from the ray li
 from the light and the scattering cosine with its complements (:class:`Cosine`). :math:`t_h` and
 :math:`h` are formed in double precision even for float32 rays (:meth:`Geometry.of`).
 
-Imports Dr.Jit only: ``dual`` (the formulation) and ``angular`` (cone crossings) both build on it.
+Imports Dr.Jit only: ``dual`` (the formulation), ``angular`` (cone crossings) and ``light`` (the light
+descriptor) build on it.
 """
 from __future__ import annotations
 
@@ -16,8 +17,14 @@ from typing import NamedTuple
 
 import drjit as dr
 
-#: relative floor on the light–ray distance h (as a fraction of |p - o| + 1e-3): L ~ 1/h
+#: relative floor on the light–ray distance h (as a fraction of |p - o| + 1e-3): L ~ 1/h, so a light
+#: on the ray line gives a large finite value (at most ~1e30 for |p - o| ~ 1), never NaN or inf
 H_EPS = 1e-9
+#: v (and |w| = 1/v) are kept within [V_MIN, V_MAX] where they divide or are divided (node positions,
+#: breakpoints in w, the far end t = inf of a ray: u = V_MAX): finite in float32, beyond any v a
+#: float32 segment reaches (v <= 2 |p - o| / h, with h >= H_EPS |p - o|)
+V_MIN = 1e-30
+V_MAX = 1e30
 
 
 class Cosine(NamedTuple):
@@ -126,7 +133,7 @@ class Geometry:
     def point_far_end(self):
         """The point at t = +inf: direction from the light is d, mu = -1."""
         F = type(self.h)
-        return self._point(F(1e30), F(0.0), F(1.0), F(2.0), F(0.0))
+        return self._point(F(V_MAX), F(0.0), F(1.0), F(2.0), F(0.0))
 
     def _point(self, u, c, s, one_minus_mu, one_plus_mu):
         t = self.t_h + self.h * u

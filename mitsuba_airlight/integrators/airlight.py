@@ -6,8 +6,8 @@ import drjit as dr
 import mitsuba as mi
 
 from mitsuba_airlight.core import dual
-from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, phase_fn, spectrum_channels,
-                     spectrum_from_channels)
+from mitsuba_airlight.model.scene import (SceneError, medium_coefficients, spectrum_channels,
+                                          spectrum_from_channels)
 from mitsuba_airlight.integrators.common import AnalyticBase
 
 
@@ -121,7 +121,7 @@ class AirlightIntegrator(AnalyticBase):
         med = dual.Medium([st[0]] if grey else st, spectrum_channels(sigma_s))
         if len(mm.lights) == 1 and not mm.lights[0].is_spot and self.light_cutoff <= 0:
             lm = mm.lights[0]
-            return dr.select(active, self.light_radiance(mm, lm, o, d, t_a, t_b, wavelengths,
+            return dr.select(active, self.light_radiance(mm, lm, o, d, [(t_a, t_b)], wavelengths,
                                                          active, med), 0.0)
         # Several lights or spots: one kernel per light, on the compacted set of rays the light
         # reaches (its cone interval is not empty, and its bound is above light_cutoff). The
@@ -131,10 +131,11 @@ class AirlightIntegrator(AnalyticBase):
         n = dr.width(o)
         total = dr.zeros(mi.Spectrum, n)
         for lm in mm.lights:
-            t_in, t_out = lm.lit_interval(o, d, t_a, t_b)
+            geo = lm.geometry(o, d)        # once for the whole batch: lit interval and bound
+            t_in, t_out = lm.lit_interval(geo, t_a, t_b)
             mask = active & (t_out > t_in)
             if self.light_cutoff > 0:
-                mask &= self.light_bound(mm, lm, o, d, med, wavelengths) >= self.light_cutoff
+                mask &= self.light_bound(mm, lm, geo, o, med, wavelengths) >= self.light_cutoff
             idx, keep, n_lit = _compacted(mask)
             gather = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
             wl = gather(wavelengths) if dr.size_v(wavelengths) != 0 else wavelengths
@@ -142,17 +143,17 @@ class AirlightIntegrator(AnalyticBase):
             # without derivatives, which could be non-finite there even with a zero adjoint
             with dr.suspend_grad(when=n_lit == 0):
                 sub = dual.Medium([gather(x) for x in med.sigma_t], [gather(x) for x in med.sigma_s])
-                L = mi.Spectrum(self.light_radiance(mm, lm, gather(o), gather(d), gather(t_in),
-                                                    gather(t_out), wl, mi.Bool(True), sub))
+                L = mi.Spectrum(self.light_radiance(mm, lm, gather(o), gather(d), [(gather(t_in), gather(t_out))],
+                                                    wl, mi.Bool(True), sub))
             dr.scatter_reduce(dr.ReduceOp.Add, total, L if n_lit else dr.detach(L), idx, keep)
             dr.eval(total)
         return dr.select(active, total, 0.0)
 
-    def light_bound(self, mm, lm, o, d, med, wavelengths):
+    def light_bound(self, mm, lm, geo, o, med, wavelengths):
         """Upper bound of one light's single scattering along the whole ray line:
-        σ_s I ρ_max π/h e^{-σ_t |p - o|} (t + r >= |p - o|, and ∫ dt/r² = π/h)."""
+        σ_s I ρ_max π/h e^{-σ_t |p - o|} (t + r >= |p - o|, and ∫ dt/r² = π/h); ``geo``: the
+        batch's :meth:`LightModel.geometry`."""
         p = lm.position()
-        geo = dual.Geometry.of(o, d, p)
         g = mm.hg_g()
         rho_max = dual.angular.INV_FOURPI * ((1 + abs(g)) / (1 - abs(g)) ** 2 if g else 1.0)
         I = lm.intensity_toward(p + (lm.spot_axis() if lm.is_spot else mi.Vector3f(1, 0, 0)),
@@ -161,28 +162,11 @@ class AirlightIntegrator(AnalyticBase):
         ss_max = med.sigma_s[0]
         for x in med.sigma_s[1:]:
             ss_max = dr.maximum(ss_max, x)
-        st_min = med.sigma_t[0]
-        for x in med.sigma_t[1:]:
-            st_min = dr.minimum(st_min, x)
-        return ss_max * I_max * rho_max * math.pi / geo.h * dr.exp(-st_min * dr.norm(p - o))
+        return ss_max * I_max * rho_max * math.pi / geo.h * dr.exp(-med.sigma_t_min() * dr.norm(p - o))
 
-    def light_radiance(self, mm, lm, o, d, t_a, t_b, wavelengths, active, med):
-        """Single scattering from one light along [t_a, t_b] (Spectrum); for a spot light the
-        segment must already be clipped to its cone (``LightModel.lit_interval``)."""
-        n = dr.width(o)
-        p = broadcast(lm.position(), n)
-        if mm.isotropic and not lm.is_spot:
-            I = broadcast(lm.intensity_toward(p + mi.Vector3f(1, 0, 0), wavelengths, active, False), n)
-            ch = dual.inscatter_isotropic(o, d, t_a, t_b, p, med, spectrum_channels(I))
-        else:
-            rho = phase_fn(mm.phase, d, wavelengths, active)
-            intensity = lm.intensity_fn(wavelengths, active, width=n)
-
-            def angular_fn(wl, cos):
-                return spectrum_channels(intensity(wl) * rho(-wl, cos))
-
-            ch = dual.inscatter(o, d, t_a, t_b, p, med, angular_fn, degree=self.degree,
-                                reduced=self.reduced,
-                                breakpoints=lambda geo: lm.breakpoints(o, d),
-                                peak_g=mm.hg_g_array())
-        return spectrum_from_channels(ch)
+    def light_radiance(self, mm, lm, o, d, intervals, wavelengths, active, med):
+        """Single scattering from one light along its lit ``intervals`` (a list of (t_in, t_out), for
+        a spot light already clipped to its cone: ``LightModel.lit_interval``) as a Spectrum: the
+        model describes the light once (``LightModel.spec``), the core integrates it."""
+        spec = lm.spec(mm, d, wavelengths, active, width=dr.width(o), degree=self.degree, reduced=self.reduced)
+        return spectrum_from_channels(dual.radiance(med, spec.lit(o, d, intervals)))

@@ -10,14 +10,18 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from mitsuba_airlight.core.geometry import Geometry
 from mitsuba_airlight.model.scene import SceneError, medium_coefficients, phase_value
 from mitsuba_airlight.integrators.common import AnalyticBase
 
 #: the light's distance to the ray is clamped to this fraction of its distance to the ray origin (and
-#: to :data:`H_ABS` absolutely) *for the angles only*: the sampling density (and the Gauss rule's change
-#: of variable) stays exact, so a light on the ray line gives large finite values, never NaN
-H_EPS = 1e-6
-H_ABS = 1e-12
+#: to :data:`ANGLE_H_ABS` absolutely) *for the angles only*: the sampling density (and the Gauss rule's
+#: change of variable) stays exact, so a light on the ray line gives large finite values, never NaN.
+#: Not the core's floor ``core.geometry.H_EPS`` (1e-9, on h itself, where L ~ 1/h): here a coarser clamp
+#: only widens the sampled angle, which the estimator's r2_c / r2 factor compensates exactly, and it
+#: is what the baselines' numbers were measured with
+ANGLE_H_EPS = 1e-6
+ANGLE_H_ABS = 1e-12
 
 
 class LightFrame:
@@ -35,12 +39,14 @@ class LightFrame:
     """
 
     def __init__(self, o, d, p, t_a, t_b):
+        # the closest approach is the core's (t_h and h formed in double precision; h floored at
+        # core.geometry.H_EPS x distance, far below the angles' own clamp ANGLE_H_EPS)
+        geo = Geometry.of(o, d, p)
         self.p = p
-        q = p - o
-        self.t_h = dr.dot(d, q)
-        self.hv = q - self.t_h * d
-        self.h = dr.norm(self.hv)
-        self.h_c = dr.maximum(self.h, dr.maximum(H_EPS * dr.norm(q), H_ABS))
+        self.t_h = geo.t_h
+        self.hv = geo.h * geo.n
+        self.h = geo.h
+        self.h_c = dr.maximum(self.h, dr.maximum(ANGLE_H_EPS * dr.norm(p - o), ANGLE_H_ABS))
         self.t_a, self.t_b = t_a, t_b
         self.s_a = t_a - self.t_h                      # signed offsets from the closest approach
         self.r2a_c = dr.fma(self.s_a, self.s_a, dr.square(self.h_c))

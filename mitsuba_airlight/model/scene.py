@@ -6,9 +6,11 @@ at every render, reads the *current* parameter values from the plugins themselve
 ``params.update()`` changes and gradients flow through.
 
 Per-ray helpers used by all integrators: :func:`medium_coefficients` (σ_s, σ_t of a medium pointer),
-:class:`LightModel.angular` (phase function × light intensity through Mitsuba's own ``eval_pdf`` and
-``sample_direction``), :func:`transmittance` (along a segment crossing null-BSDF medium boundaries),
-and :func:`surface_direct` (direct lighting at a surface from every point/spot light).
+:meth:`LightModel.spec` (one light as the core's :class:`~mitsuba_airlight.core.light.LightSpec`: phase
+function × light intensity through Mitsuba's own ``eval_pdf`` and ``sample_direction``, the spot's cones,
+the fit plan), :meth:`LightModel.intensity_fn`, :func:`phase_fn` and :func:`transmittance` (along a
+segment crossing null-BSDF medium boundaries, as many as the plugin's ``max_crossings``). Direct
+lighting of surfaces (``surface_direct``) is in ``integrators.common``.
 """
 from __future__ import annotations
 
@@ -21,10 +23,9 @@ import mitsuba as mi
 import numpy as np
 
 from mitsuba_airlight.core import angular
+from mitsuba_airlight.core.geometry import Geometry
+from mitsuba_airlight.core.light import Cone, FitPlan, LightSpec, lit_interval
 from mitsuba_airlight.errors import SceneError
-
-#: most null-BSDF medium boundaries followed along one camera or shadow ray
-MAX_CROSSINGS = 8
 
 SUPPORTED_EMITTERS = ("PointLight", "SpotLight")
 ISOTROPIC = "IsotropicPhaseFunction"
@@ -233,28 +234,46 @@ class LightModel:
         cutoff, beam = self.spot_angles()
         return beam < cutoff - 1e-7
 
-    def lit_interval(self, o, d, t_a, t_b, geo=None):
-        """The part of [t_a, t_b] the light reaches: a spot's cutoff cone (one interval, the cone
-        being convex); the whole segment for a point light. Solved relative to the light's closest
-        point on the ray (``geo``: the core's ``dual.Geometry`` of (o, d, light), computed if not
-        given), so it stays accurate far from the origin and for rays grazing the apex. A spot's
-        ends come back in double precision (``dual.inscatter`` accepts them: a float32 t ~ |p - o|
-        is off by ulp(t)/h in u = (t - t_h)/h, a large error at a hard edge near the apex)."""
+    def cones(self):
+        """The spot's (cutoff, beam) :class:`~mitsuba_airlight.core.light.Cone`: the lit cone and the
+        beam cone where the falloff has kinks (None where the spot has no beam edge); (None, None) for a
+        point light. Opaque angles: every spot light traces the same kernel."""
         if not self.is_spot:
-            return t_a, t_b
-        cutoff, _ = self.spot_angles_opaque()
-        return angular.cone_interval(o, d, self.position(), self.spot_axis(), dr.cos(cutoff), t_a, t_b,
-                                     geo=geo, double=True)
+            return None, None
+        cutoff, beam = self.spot_angles_opaque()
+        axis = self.spot_axis()
+        return Cone(axis, dr.cos(cutoff)), (Cone(axis, dr.cos(beam)) if self.has_beam_edge else None)
 
-    def breakpoints(self, o, d, geo=None):
-        """Ray parameters where f has kinks inside the lit interval: the spot's beam-cone edges
-        (relative to the closest point, as :meth:`lit_interval`; in double precision, which
-        ``dual.inscatter`` accepts: it forms v(t) in double)."""
-        if not self.has_beam_edge:
-            return []
-        _, beam = self.spot_angles_opaque()
-        return angular.cone_crossings(o, d, self.position(), self.spot_axis(), dr.cos(beam), geo=geo,
-                                      double=True)
+    def geometry(self, o, d):
+        """The core's closest-approach :class:`~mitsuba_airlight.core.geometry.Geometry` of the rays
+        and this light: built once per ray batch, for :meth:`lit_interval` and the light bound."""
+        return Geometry.of(o, d, self.position())
+
+    def lit_interval(self, geo, t_a, t_b):
+        """The part of [t_a, t_b] the light reaches: a spot's cutoff cone (one interval, the cone
+        being convex); the whole segment for a point light. Solved by the core relative to the light's
+        closest point (``geo``: :meth:`geometry`), so it stays accurate far from the origin and for rays
+        grazing the apex; a spot's ends come back in double precision (a float32 t ~ |p - o| is off by
+        ulp(t)/h in u = (t - t_h)/h, a large error at a hard edge near the apex)."""
+        return lit_interval(geo, self.position(), self.cones()[0], t_a, t_b)
+
+    def spec(self, mm: "MediumModel", d, wavelengths, active=True, width: int = 1,
+             degree: Optional[int] = None, reduced: bool = True) -> LightSpec:
+        """This light in medium ``mm`` as the core's :class:`~mitsuba_airlight.core.light.LightSpec`
+        for a batch of ``width`` rays of direction ``d``: f = phase x intensity (Mitsuba's own
+        intensity on the axis, the spot falloff in closed form, the medium's phase through
+        :func:`phase_fn`), the spot's cones, and the fit plan decided here from the scene: the exact
+        closed form for an isotropic medium lit by a point light, else ``degree``, ``reduced`` and the
+        HG peak split for the medium's g."""
+        p = broadcast(self.position(), width)
+        intensity = self.intensity_fn(wavelengths, active, width=width)
+        if mm.isotropic and not self.is_spot:
+            I = spectrum_channels(intensity(None))
+            return LightSpec(p, lambda wl, cos: [x * angular.INV_FOURPI for x in I], FitPlan(exact=True))
+        rho = phase_fn(mm.phase, d, wavelengths, active)
+        cutoff, beam = self.cones()
+        return LightSpec(p, lambda wl, cos: spectrum_channels(intensity(wl) * rho(-wl, cos)),
+                         FitPlan.of(mm.hg_g(), degree, reduced), g=mm.hg_g_array(), cutoff=cutoff, beam=beam)
 
 
 def phase_fn(phase, d, wavelengths, active=True):
@@ -411,7 +430,7 @@ class SceneModel:
 # Transport helpers shared by the integrators
 # ------------------------------------------------------------------------------------------------
 
-def transmittance(scene, ray, medium, t_max, active, crossings: int = MAX_CROSSINGS):
+def transmittance(scene, ray, medium, t_max, active, crossings: int):
     """Transmittance (Spectrum) along ``ray`` (unit direction) up to distance ``t_max``, starting
     in ``medium`` and passing through at most ``crossings`` null-BSDF medium boundaries; 0 where a
     non-null surface blocks the way. Unrolled in Python (not a symbolic loop) so that both AD

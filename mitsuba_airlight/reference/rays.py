@@ -321,7 +321,7 @@ def excluded(case, ref):
     """Why the float32 result cannot be compared with the reference (None: it can): the reference is
     not a normal float32, or the light lies within the core's documented floor of the segment.
     Everything else is compared: segments that subtend a small angle at the light (the core's Gauss
-    rule in v, dual._short_fix) and spot rays grazing the apex (the lit interval reaches the core in
+    rule in v, dual._gauss_rule_v) and spot rays grazing the apex (the lit interval reaches the core in
     double precision, angular.cone_interval(double=True)) included."""
     if not math.isfinite(ref) or ref > FLT_MAX:
         return "reference infinite / above float32 range"

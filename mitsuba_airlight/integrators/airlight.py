@@ -31,6 +31,27 @@ def _compacted(mask):
     return mi.UInt32(real + pad), mi.Bool([True] * n + [False] * (MIN_LANES - n)), n
 
 
+def _stacked(pieces, n):
+    """The lit pieces ``[(mask, t_in, t_out), ...]`` of a batch of ``n`` rays as one batch of
+    ``len(pieces) * n`` lanes: ``(mask, t_in, t_out, ray_of)``, ``ray_of`` the ray of each lane (None
+    for a single piece: the lanes are the rays). Evaluated in one launch instead of one per piece
+    (each launch traces the whole dual formulation again in Python: ~25 ms a piece)."""
+    if len(pieces) == 1:
+        mask, t_in, t_out = pieces[0]
+        return mask, t_in, t_out, None
+    k = len(pieces)
+    lane = dr.arange(mi.UInt32, k * n)
+    piece, ray_of = lane // n, lane % n
+    stack = []
+    for j in range(3):
+        parts = [pc[j] for pc in pieces]
+        out = dr.gather(type(parts[0]), parts[0], ray_of)
+        for i in range(1, k):
+            out = dr.select(piece == i, dr.gather(type(parts[i]), parts[i], ray_of), out)
+        stack.append(out)
+    return stack[0], stack[1], stack[2], ray_of
+
+
 class AirlightIntegrator(AnalyticBase):
     r"""
     .. _integrator-airlight:
@@ -59,6 +80,25 @@ class AirlightIntegrator(AnalyticBase):
          whole ray line) is below this radiance. 0 disables culling; rays outside a spot's cone are
          always skipped (exactly). (Default: 0)
 
+     * - shadows
+       - |bool|
+       - Volumetric shadows: fog that scene geometry hides from a light gets no light from it (each
+         light's lit intervals along a segment, see ``mitsuba_airlight.model.shadows``). Scenes
+         without shapes that can shadow (null-BSDF boundaries never do) trace no visibility work.
+         (Default: |true|)
+
+     * - shadow_samples
+       - |int|
+       - Visibility points N per segment and light, stratified in the equiangular angle and jittered
+         per sample: a shadow wider than the spacing (the angle an occluder subtends *at the light*,
+         against :math:`\pi/N` for an unbounded ray) is exact to the refinement tolerance; a thinner
+         one is estimated without bias over the jitter. (Default: 8)
+
+     * - shadow_refine
+       - |int|
+       - Bisection steps placing each change of visibility (tolerance: the spacing over
+         :math:`2^{\text{refine}}`). (Default: 10)
+
      * - hide_emitters
        - |bool|
        - Hide directly visible emitters. Point and spot lights are never directly visible; kept for
@@ -77,9 +117,9 @@ class AirlightIntegrator(AnalyticBase):
 
     Renders single scattering from ``point`` and ``spot`` lights in ``homogeneous`` media in closed
     form (the reduced dual formulation of Pegoraro et al.), plus direct lighting of the first
-    non-null surface with a shadow ray and transmittance on both legs. This is what ``volpath`` with
-    ``max_depth=2`` computes, without noise, **except volumetric shadows cast by scene geometry**:
-    fog between a light and an occluder is lit as if the occluder were absent.
+    non-null surface with a shadow ray and transmittance on both legs, and volumetric shadows: fog
+    hidden from a light by scene geometry is dark. This is what ``volpath`` with ``max_depth=2``
+    computes, without noise (except the jitter of shadows thinner than the visibility spacing).
 
     The traced kernel is specialized on the scene: isotropic phase and point light take the exact
     path (no fit), grey :math:`\sigma_t` evaluates the :math:`E_1` terms once for all channels,
@@ -119,7 +159,7 @@ class AirlightIntegrator(AnalyticBase):
         grey = mm.grey()
         st = spectrum_channels(sigma_t)
         med = dual.Medium([st[0]] if grey else st, spectrum_channels(sigma_s))
-        if len(mm.lights) == 1 and not mm.lights[0].is_spot and self.light_cutoff <= 0:
+        if len(mm.lights) == 1 and not mm.lights[0].is_spot and self.light_cutoff <= 0 and not self.shadowed():
             lm = mm.lights[0]
             return dr.select(active, self.light_radiance(mm, lm, o, d, [(t_a, t_b)], wavelengths,
                                                          active, med), 0.0)
@@ -136,18 +176,26 @@ class AirlightIntegrator(AnalyticBase):
             mask = active & (t_out > t_in)
             if self.light_cutoff > 0:
                 mask &= self.light_bound(mm, lm, geo, o, med, wavelengths) >= self.light_cutoff
-            idx, keep, n_lit = _compacted(mask)
-            gather = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
-            wl = gather(wavelengths) if dr.size_v(wavelengths) != 0 else wavelengths
-            # a light that lights no ray is traced on stand-in lanes (lane 0, outside its reach):
-            # without derivatives, which could be non-finite there even with a zero adjoint
-            with dr.suspend_grad(when=n_lit == 0):
-                sub = dual.Medium([gather(x) for x in med.sigma_t], [gather(x) for x in med.sigma_s])
-                L = mi.Spectrum(self.light_radiance(mm, lm, gather(o), gather(d), [(gather(t_in), gather(t_out))],
-                                                    wl, mi.Bool(True), sub))
-            dr.scatter_reduce(dr.ReduceOp.Add, total, L if n_lit else dr.detach(L), idx, keep)
-            dr.eval(total)
+            pieces = self.lit_pieces(lm, o, d, t_in, t_out, mask, sampler)
+            self._add_light(total, mm, lm, *_stacked(pieces, n), o, d, wavelengths, med)
         return dr.select(active, total, 0.0)
+
+    def _add_light(self, total, mm, lm, mask, t_in, t_out, ray_of, o, d, wavelengths, med):
+        """``total += `` the light's radiance on the lit pieces (lanes of ``mask``: piece [t_in,
+        t_out] of ray ``ray_of``), evaluated on the compacted lanes: one traced kernel for every
+        light of a kind, whatever the number of pieces."""
+        idx, keep, n_lit = _compacted(mask)
+        ray = dr.gather(mi.UInt32, ray_of, idx) if ray_of is not None else idx
+        gather = lambda x: dr.gather(type(x), x, ray)  # noqa: E731
+        wl = gather(wavelengths) if dr.size_v(wavelengths) != 0 else wavelengths
+        # a light that lights no ray is traced on stand-in lanes (lane 0, outside its reach):
+        # without derivatives, which could be non-finite there even with a zero adjoint
+        with dr.suspend_grad(when=n_lit == 0):
+            sub = dual.Medium([gather(x) for x in med.sigma_t], [gather(x) for x in med.sigma_s])
+            t0, t1 = (dr.gather(type(t), t, idx) for t in (t_in, t_out))
+            L = mi.Spectrum(self.light_radiance(mm, lm, gather(o), gather(d), [(t0, t1)], wl, mi.Bool(True), sub))
+        dr.scatter_reduce(dr.ReduceOp.Add, total, L if n_lit else dr.detach(L), ray, keep)
+        dr.eval(total)
 
     def light_bound(self, mm, lm, geo, o, med, wavelengths):
         """Upper bound of one light's single scattering along the whole ray line:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.scene import SceneModel, SceneError, broadcast, medium_coefficients, transmittance, _is_null_bsdf
 
 
@@ -24,6 +25,15 @@ class AnalyticBase(mi.SamplingIntegrator):
         if self.unsupported not in ("error", "ignore"):
             raise SceneError(f"{self.class_name_short()}: parameter 'unsupported' must be 'error' or "
                              f"'ignore', got '{self.unsupported}'")
+        self.shadows = bool(props.get("shadows", True))
+        self.shadow_samples = int(props.get("shadow_samples", shadows.DEFAULT_SAMPLES))
+        self.shadow_refine = int(props.get("shadow_refine", shadows.DEFAULT_REFINE))
+        if not 1 <= self.shadow_samples <= 64:
+            raise SceneError(f"{self.class_name_short()}: parameter 'shadow_samples' must lie in [1, 64], "
+                             f"got {self.shadow_samples}")
+        if not 0 <= self.shadow_refine <= 30:
+            raise SceneError(f"{self.class_name_short()}: parameter 'shadow_refine' must lie in [0, 30], "
+                             f"got {self.shadow_refine}")
         self._model = None
         self._model_scene = None
 
@@ -36,7 +46,32 @@ class AnalyticBase(mi.SamplingIntegrator):
         if self._model is None or self._model_scene is not scene:
             self._model = SceneModel(scene, unsupported=self.unsupported)
             self._model_scene = scene
+            if self.shadows:
+                # built here, before any trace: building the occluders' scene inside the first
+                # sample() trace changed that trace, so the second render compiled its kernels again
+                self._model.occluders  # noqa: B018
         return self._model
+
+    def shadowed(self) -> bool:
+        """Whether the current scene's geometry can shadow its fog (and shadows are on): decided in
+        Python, so scenes without occluders trace no visibility work at all."""
+        return self.shadows and self._model is not None and self._model.occluders.any
+
+    def lit_pieces(self, lm, o, d, t_in, t_out, mask, sampler):
+        """The parts of [t_in, t_out] (the light's cone interval) that light ``lm`` reaches past the
+        scene's occluders, as ``[(mask, t_in, t_out), ...]`` over the whole batch: one piece without
+        occluders; else the lit intervals of :func:`shadows.lit_intervals` (jittered by one sampler
+        dimension; detached: their ends move with the light's pose, a derivative not included)."""
+        if not self.shadowed():
+            return [(mask, t_in, t_out)]
+        F = type(o.x)
+        xi = sampler.next_1d(mask) if sampler is not None else F(0.5)
+        with dr.suspend_grad():
+            iv = shadows.lit_intervals(self._model.occluders, dr.detach(o), dr.detach(d), t_in, t_out,
+                                       dr.detach(broadcast(lm.position(), dr.width(o))), xi,
+                                       self.shadow_samples, self.shadow_refine, mask)
+            dr.eval(iv.t_in, iv.t_out, iv.lit)
+        return [(mask & lit, a, b) for a, b, lit in zip(iv.t_in, iv.t_out, iv.lit)]
 
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         # Build and validate the scene model before tracing: doing it inside the first sample()

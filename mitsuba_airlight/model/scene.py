@@ -23,6 +23,7 @@ import mitsuba as mi
 import numpy as np
 
 from mitsuba_airlight.core import angular
+from mitsuba_airlight.model.shadows import Occluders
 from mitsuba_airlight.core.geometry import Geometry
 from mitsuba_airlight.core.light import Cone, FitPlan, LightSpec, lit_interval
 from mitsuba_airlight.errors import SceneError
@@ -421,6 +422,13 @@ class SceneModel:
                     f"airlight: light {lm.name} is outside every participating medium; the analytic "
                     f"model needs each light inside the medium it lights (its light would reach the fog "
                     f"only through a medium boundary)")
+
+    @property
+    def occluders(self):
+        """The shapes that can shadow the fog (:class:`shadows.Occluders`), found once per scene."""
+        if getattr(self, "_occluders", None) is None:
+            self._occluders = Occluders.of(self.scene)
+        return self._occluders
 
     def has_surfaces(self) -> bool:
         return any(not _is_null_bsdf(sh.bsdf()) for sh in self.scene.shapes())

@@ -182,8 +182,14 @@ def lit_intervals(occ: Occluders, o, d, t_a, t_b, p, xi, samples: int = DEFAULT_
     """The lit intervals of the segment [t_a, t_b] of the rays (o, d) for a light at ``p`` (see the
     module docstring). ``xi``: one jitter in [0, 1) per ray. Without occluders: the segment itself."""
     active = mi.Bool(active)
+    # the ends keep their precision (a spot's cone interval comes in double, see core.light) in the
+    # intervals returned; visibility itself is found in the rays' Float type
+    T = type(t_a) if dr.is_array_v(t_a) else mi.Float
+    t_a, t_b = T(t_a), T(t_b)
     if not occ.any:
-        return LitIntervals([mi.Float(t_a)], [mi.Float(t_b)], [active & (t_b > t_a)], mi.UInt32(0))
+        return LitIntervals([t_a], [t_b], [active & (t_b > t_a)], mi.UInt32(0))
+    seg_a, seg_b = t_a, t_b
+    t_a, t_b = mi.Float(t_a), mi.Float(t_b)
     geo = Geometry.of(o, d, p)
     th_a, th_b = _theta_range(geo, t_a, t_b)
     need = active & occ.may_shadow(p, o + d * dr.select(dr.isfinite(t_a), t_a, 0.0),
@@ -199,19 +205,19 @@ def lit_intervals(occ: Occluders, o, d, t_a, t_b, p, xi, samples: int = DEFAULT_
             for g in range(len(pts) - 1)]
     _widen_thin(th_x, change, pts, (th_b - th_a) / samples)
     slots = (len(pts) + 1) // 2
-    t_in = [mi.Float(0.0) for _ in range(slots)]
-    t_out = [mi.Float(0.0) for _ in range(slots)]
+    t_in = [T(0.0) for _ in range(slots)]
+    t_out = [T(0.0) for _ in range(slots)]
     lit = [mi.Bool(False) for _ in range(slots)]
     slot = mi.UInt32(0)
-    start = mi.Float(t_a)                  # where the current lit run began (if one is open)
+    start = seg_a                          # where the current lit run began (if one is open)
     changes = mi.UInt32(0)
     for g in range(len(pts) - 1):
-        t_x = _t_of(geo, th_x[g])
+        t_x = T(_t_of(geo, th_x[g]))
         closes = change[g] & vis[g]        # a lit run ends at t_x
         _store(t_in, t_out, lit, closes, slot, start, t_x)
         start = dr.select(change[g] & ~vis[g], t_x, start)
         slot += dr.select(closes, 1, 0)
         changes += dr.select(change[g], 1, 0)
-    _store(t_in, t_out, lit, active & vis[-1], slot, start, mi.Float(t_b))  # the run reaching t_b
+    _store(t_in, t_out, lit, active & vis[-1], slot, start, seg_b)  # the run reaching t_b
     lit = [x & (hi > lo) for x, lo, hi in zip(lit, t_in, t_out)]
     return LitIntervals(t_in, t_out, lit, changes)

@@ -29,8 +29,8 @@ errors, so neither the per-pixel t statistic nor the independence of pixels behi
 error would hold). The filter is the same for both integrators: it changes nothing that is compared.
 
 Every random choice is seeded (airlight seed 0, volpath seed 1): the test is deterministic.
-The volumetric-shadow constraint (no fog the camera sees is shadowed from a light by geometry, which
-airlight does not model) is checked geometrically in ``test_scenes_load.py``.
+The ``shafts_*`` scenes have geometry shadowing the fog the camera sees (volumetric shadows: the lit
+intervals of ``mitsuba_airlight.model.shadows``); the others have none in view.
 
 Run as a script (``python tests/test_scenes_agree.py [--seed=N] [scene ...]``) to print the numbers.
 """

@@ -9,26 +9,7 @@ from mitsuba_airlight.core import dual
 from mitsuba_airlight.model.scene import (SceneError, medium_coefficients, spectrum_channels,
                                           spectrum_from_channels)
 from mitsuba_airlight.integrators.common import AnalyticBase
-
-
-#: fewest lanes a per-light kernel is traced with: a width-1 input is a scalar in the traced kernel
-#: (loaded once and broadcast), so a light reaching one ray would compile a kernel of its own
-MIN_LANES = 2
-
-
-def _compacted(mask):
-    """(indices of the set lanes of ``mask``, a mask of which of them are real, their number). A light
-    that reaches no ray, or one, is still traced, on :data:`MIN_LANES` lanes whose extra results are
-    discarded: skipping it would leave its kernel untraced until the first frame where it lights two
-    rays, which would then compile mid-animation (a beam turning into view). The extra lanes repeat
-    the real one (or lane 0 when there is none; see segment_radiance)."""
-    idx = dr.compress(mask)
-    n = dr.width(idx)
-    if n >= MIN_LANES:
-        return idx, dr.opaque(mi.Bool, True, n), n  # opaque: the same kernel as the padded case
-    real = idx.numpy().tolist() if n else []
-    pad = (real[:1] or [0]) * (MIN_LANES - n)
-    return mi.UInt32(real + pad), mi.Bool([True] * n + [False] * (MIN_LANES - n)), n
+from mitsuba_airlight.model.lanes import compacted as _compacted
 
 
 def _stacked(pieces, n):

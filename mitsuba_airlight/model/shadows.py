@@ -46,6 +46,7 @@ import drjit as dr
 import mitsuba as mi
 
 from mitsuba_airlight.core.geometry import Geometry
+from mitsuba_airlight.model.lanes import compacted
 
 #: the segment's end points are tested this fraction of the angle range inside the segment: a segment
 #: ending on a surface would otherwise test visibility from the surface itself
@@ -156,16 +157,37 @@ def _widen_thin(th_x, change, pts, spacing):
     visibility stands; consecutive such points (a comb of thin features) are left as refined."""
     iso = [change[k - 1] & change[k] for k in range(1, len(pts) - 1)]
     for j, k in enumerate(range(1, len(pts) - 1)):
-        alone = iso[j]
+        alone = iso[j]                  # (no &=: it would change iso[j] itself, read again below)
         if j > 0:
-            alone &= ~iso[j - 1]
+            alone = alone & ~iso[j - 1]
         if j + 1 < len(iso):
-            alone &= ~iso[j + 1]
+            alone = alone & ~iso[j + 1]
         lo, hi = th_x[k - 1], th_x[k]
         thin = alone & (hi - lo < spacing)
         mid = 0.5 * (lo + hi)
         th_x[k - 1] = dr.select(thin, dr.maximum(mid - 0.5 * spacing, pts[k - 1]), lo)
         th_x[k] = dr.select(thin, dr.minimum(mid + 0.5 * spacing, pts[k + 1]), hi)
+
+
+def _refined(occ, o, d, p, pts, vis, change, steps):
+    """The angle of each gap's change of visibility (bisected, :func:`_bisect`; the gap's start where
+    it has none), each gap's bisection run on the compacted rays whose visibility changes there: the
+    cost is ``steps`` queries per change found, not per gap and ray (bisecting every gap of every ray
+    made shadowed frames 4x the unshadowed ones)."""
+    dr.eval(*vis, *pts, *change)
+    out = []
+    for k in range(len(pts) - 1):
+        idx, keep, _ = compacted(change[k])
+        g = lambda x: dr.gather(type(x), x, idx)  # noqa: E731
+        o_, d_ = g(o), g(d)
+        p_ = g(p) if dr.width(p) > 1 else p
+        geo = Geometry.of(o_, d_, p_)
+        th = _bisect(occ, lambda th: o_ + d_ * _t_of(geo, th), p_, g(pts[k]), g(pts[k + 1]), g(vis[k]),
+                     steps, keep)
+        full = dr.zeros(type(th), dr.width(pts[k]))
+        dr.scatter(full, th, idx, keep)
+        out.append(dr.select(change[k], full, pts[k]))
+    return out
 
 
 def _store(t_in, t_out, lit, closes, slot, start, end):
@@ -201,8 +223,7 @@ def lit_intervals(occ: Occluders, o, d, t_a, t_b, p, xi, samples: int = DEFAULT_
     pts = _points(th_a, th_b, samples, xi)
     vis = [occ.visible(x_of(th), p, need) | ~need for th in pts]
     change = [need & (vis[g] != vis[g + 1]) for g in range(len(pts) - 1)]
-    th_x = [_bisect(occ, x_of, p, pts[g], pts[g + 1], vis[g], refine, change[g])
-            for g in range(len(pts) - 1)]
+    th_x = _refined(occ, o, d, p, pts, vis, change, refine)
     _widen_thin(th_x, change, pts, (th_b - th_a) / samples)
     slots = (len(pts) + 1) // 2
     t_in = [T(0.0) for _ in range(slots)]

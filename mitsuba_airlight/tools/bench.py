@@ -45,7 +45,9 @@ MAX_LANES = 1 << 24
 THRESHOLDS = (1e-2, 1e-3)
 #: scenes whose reference can be checked against reference.inscatter (one point light, unbounded fog)
 CHECKABLE = ("point_fog", "hg_halo")
-TARGETS = {"point_fog": 2.2, "lighthouse": 6.0, "street": 20.0}
+TARGETS = {"point_fog": 2.2, "lighthouse": 6.0, "street": 20.0, "shafts_window": 12.0, "shafts_room": 12.0}
+#: scenes with volumetric shadows: their frame time is also reported without shadows (shadows=false)
+SHADOW_SCENES = ("shafts_window", "shafts_room", "shafts_street", "shafts_lighthouse")
 
 
 def log(msg: str) -> None:
@@ -445,6 +447,8 @@ def run_targets(args, results: dict) -> list[dict]:
             integs["airlight_nocut"] = mi.load_dict({"type": "airlight"})
         else:
             integs["airlight"] = mi.load_dict({"type": "airlight"})
+        if name in SHADOW_SCENES:
+            integs["airlight_noshadow"] = mi.load_dict({"type": "airlight", "shadows": False})
         log(f"[targets] {name} {R}x{R}")
         scene = _load(name, (R, R))
         ft = frame_times(scene, integs, rounds)
@@ -452,6 +456,9 @@ def run_targets(args, results: dict) -> list[dict]:
         extra = ""
         if "airlight_nocut" in ft:
             extra = f"; without culling {ft['airlight_nocut']['median_s'] / ft['floor']['median_s']:.1f}×"
+        if "airlight_noshadow" in ft:
+            extra = (f"; without shadows (wrong here) "
+                     f"{ft['airlight_noshadow']['median_s'] / ft['floor']['median_s']:.1f}×")
         rows.append({"what": f"{name}: airlight / floor frame time", "target": f"≤ {target:g}×",
                      "measured": f"{ratio:.2f}×", "met": ratio <= target,
                      "note": (f"floor {fmt_t(ft['floor']['median_s'])}, airlight "

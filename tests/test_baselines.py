@@ -264,21 +264,27 @@ def test_degenerate_rays_finite(integ, spot):
 # ---------------------------------------------------------------------------------------------
 # image level: registration, spot + HG + floor, no NaN/Inf
 # ---------------------------------------------------------------------------------------------
+def fog_view(integrator: dict, sigma_t, g: float, res: int, spp: int) -> dict:
+    """A scene dict: a camera at (0, 1, 6) looking at (0, 1, 0) inside HG fog (albedo 0.8), box
+    filter."""
+    return {"type": "scene", "integrator": integrator,
+            "fog": {"type": "homogeneous", "id": "fog", "sigma_t": sigma_t, "albedo": 0.8,
+                    "phase": {"type": "hg", "g": g}},
+            "sensor": {"type": "perspective", "fov": 60, "medium": {"type": "ref", "id": "fog"},
+                       "to_world": mi.ScalarTransform4f().look_at(origin=[0, 1, 6], target=[0, 1, 0],
+                                                                  up=[0, 1, 0]),
+                       "film": {"type": "hdrfilm", "width": res, "height": res,
+                                "rfilter": {"type": "box"}},
+                       "sampler": {"type": "independent", "sample_count": spp}}}
+
+
 def image_scene(integrator: dict, res: int = 16, floor: bool = True, variant_float: bool = False):
     st = 0.2 if variant_float else {"type": "rgb", "value": [0.3, 0.2, 0.1]}
-    d = {"type": "scene", "integrator": integrator,
-         "fog": {"type": "homogeneous", "id": "fog", "sigma_t": st, "albedo": 0.8,
-                 "phase": {"type": "hg", "g": 0.4}},
-         "sensor": {"type": "perspective", "fov": 60, "medium": {"type": "ref", "id": "fog"},
-                    "to_world": mi.ScalarTransform4f().look_at(origin=[0, 1, 6], target=[0, 1, 0],
-                                                               up=[0, 1, 0]),
-                    "film": {"type": "hdrfilm", "width": res, "height": res,
-                             "rfilter": {"type": "box"}},
-                    "sampler": {"type": "independent", "sample_count": 4}},
-         "spot": {"type": "spot", "intensity": 30.0, "cutoff_angle": 30, "beam_width": 20,
-                  "to_world": mi.ScalarTransform4f().look_at(origin=[0, 3, 0], target=[0, 0, 0.5],
-                                                             up=[0, 0, 1])},
-         "pt": {"type": "point", "intensity": 5.0, "position": [1, 1, 2]}}
+    d = fog_view(integrator, st, 0.4, res, 4)
+    d |= {"spot": {"type": "spot", "intensity": 30.0, "cutoff_angle": 30, "beam_width": 20,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 3, 0], target=[0, 0, 0.5],
+                                                              up=[0, 0, 1])},
+          "pt": {"type": "point", "intensity": 5.0, "position": [1, 1, 2]}}
     if floor:
         d["floor"] = {"type": "rectangle", "bsdf": {"type": "diffuse"},
                       "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90).scale(10)}
@@ -400,3 +406,196 @@ def test_other_variants_render(variant):
     res = subprocess.run([sys.executable, "-c", _VARIANT_SCRIPT, variant], capture_output=True,
                          text=True, timeout=120)
     assert res.returncode == 0 and res.stdout.strip().endswith("ok"), res.stderr[-3000:]
+
+
+# ---------------------------------------------------------------------------------------------
+# volumetric shadows: one visibility query per node / sample (issue 14.6)
+# ---------------------------------------------------------------------------------------------
+#: the occluder of the shadowed scenes: a sphere 1.1 below and beside the light, shadowing the fog
+#: under it (a cone of about 50 degrees seen across the view) and part of the floor
+BALL_C, BALL_R = [0.3, 1.9, 0.2], 0.45
+#: the shadowed-scene airlight reference: shadows placed far beyond what the bounds below resolve
+AIR_SHADOWED = {"type": "airlight", "shadow_samples": 32, "shadow_refine": 12}
+
+
+def shadow_scene(integrator: dict, spot: bool = False, res: int = 24, shapes: bool = True):
+    """Camera in HG fog, a point light (or a spot pointing down) at (0, 3, 0), a diffuse sphere under
+    the light and a diffuse floor; ``shapes=False``: the same fog and light alone."""
+    d = fog_view(integrator, 0.25, 0.3, res, 1)
+    if spot:
+        d["light"] = {"type": "spot", "intensity": 30.0, "cutoff_angle": 40, "beam_width": 30,
+                      "to_world": mi.ScalarTransform4f().look_at(origin=[0, 3, 0], target=[0, 0, 0.5],
+                                                                 up=[0, 0, 1])}
+    else:
+        d["light"] = {"type": "point", "intensity": 20.0, "position": [0.0, 3.0, 0.0]}
+    if shapes:
+        d["ball"] = {"type": "sphere", "center": BALL_C, "radius": BALL_R, "bsdf": {"type": "diffuse"}}
+        d["floor"] = {"type": "rectangle", "bsdf": {"type": "diffuse"},
+                      "to_world": mi.ScalarTransform4f().rotate([1, 0, 0], -90).scale(10)}
+    return mi.load_dict(d)
+
+
+def centre_radiance(scene, M: int = 1, seed: int = 0):
+    """The radiance of M camera rays through each pixel centre (the full camera-ray walk,
+    ``integrator.sample``), float64 of shape (H, W, M) (first channel): every integrator sees the
+    same rays, and the only randomness left is the integrator's own (``seed``)."""
+    integ = scene.integrator()
+    sensor = scene.sensors()[0]
+    W, H = sensor.film().crop_size()
+    n = W * H * M
+    pix = dr.arange(mi.UInt32, n) // M
+    pos = mi.Point2f((mi.Float(pix % W) + 0.5) / W, (mi.Float(pix // W) + 0.5) / H)
+    ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5))
+    sampler = mi.load_dict({"type": "independent"})
+    sampler.seed(seed, n)
+    integ.model(scene)
+    L, _, _ = integ.sample(scene, sampler, ray, sensor.get_medium())
+    a = np.asarray(L, dtype=np.float64)
+    assert a.shape == (3, n) and np.all(np.isfinite(a)) and np.all(a >= 0)
+    return a[0].reshape(H, W, M)
+
+
+@pytest.fixture(scope="module", params=[False, True], ids=["point", "spot"])
+def shadowed_airlight(request):
+    """(spot, airlight's shadowed image, its unshadowed image) at the pixel centres; airlight's
+    shadow jitter averaged over 4 lanes (its spread is ~1e-6 of the image maximum here)."""
+    spot = request.param
+    air = centre_radiance(shadow_scene(AIR_SHADOWED, spot), M=4, seed=1).mean(axis=2)
+    unshadowed = centre_radiance(shadow_scene({"type": "airlight", "shadows": False}, spot))[..., 0]
+    return spot, air, unshadowed
+
+
+#: bound of max |raymarch gauss 2048 nodes - airlight| / max(airlight image) on the shadowed scenes
+GAUSS_SHADOW_BOUND = {False: 2e-4, True: 1e-3}
+
+
+def test_raymarch_gauss_shadowed_matches_airlight(shadowed_airlight):
+    """Raymarch's Gauss rule, a visibility query per node, converges to airlight's shadowed image.
+
+    Why the bound: without shadows 2048 nodes agree to float32 rounding (point light), but
+    visibility is a step function along the ray, so on every ray crossing a shadow edge the rule
+    integrates a discontinuous integrand and converges only like 1/nodes (one node's weight,
+    ~pi/N of the angle, is misplaced per edge). Measured max |diff| / image max at 256 / 2048 nodes:
+    3.7e-4 / 5.8e-5 (point), 1.9e-3 / 3.3e-4 (spot: the cone's edges add their own kinks); mean
+    |diff| / mean 1.8e-5 (point), 2.0e-4 (spot). Bounds: 2e-4 (point) and 1e-3 (spot), 3x the
+    measured value, still 100x (point) and 120x (spot) below what the shadow changes in the image
+    (2.2 % and 12 % of the maximum). The error must also fall with the node count (256 -> 2048:
+    measured 6.3x and 5.8x, 8x for 1/N), and the unshadowed image must fail the bound.
+    """
+    spot, air, unshadowed = shadowed_airlight
+    scale = air.max()
+    errs = {}
+    for N in (256, 2048):
+        g = centre_radiance(shadow_scene({"type": "raymarch", "rule": "gauss", "steps": N}, spot))
+        errs[N] = np.abs(g[..., 0] - air).max() / scale
+    bound = GAUSS_SHADOW_BOUND[spot]
+    assert errs[2048] < bound, errs
+    assert errs[256] > 4 * errs[2048], errs
+    assert np.abs(unshadowed - air).max() / scale > 50 * bound
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_equiangular_shadowed_matches_airlight(shadowed_airlight, seed):
+    """Equiangular with a shadow ray per sample stays unbiased: at 4096 samples per pixel centre,
+    |z| < 4 against airlight's shadowed image on >= 99 % of the pixels (measured: all, max |z|
+    3.0-3.9, chi^2 per pixel ~0.9), while the unshadowed estimate fails it (11 % of the pixels
+    beyond 4 sigma). Pixels with no variance (outside the spot's cone) must agree exactly."""
+    spot, air, _ = shadowed_airlight
+
+    def z_scores(integ):
+        a = centre_radiance(shadow_scene(integ, spot), M=4096, seed=seed)
+        m, se = a.mean(axis=2), a.std(axis=2, ddof=1) / math.sqrt(a.shape[2])
+        flat = se == 0
+        assert np.all(np.abs(m - air)[flat] <= 1e-6 * air.max())
+        return np.abs(m - air)[~flat] / se[~flat], se
+
+    z, se = z_scores({"type": "equiangular"})
+    assert np.mean(z < 4.0) >= 0.99, np.sort(z)[-10:]
+    assert np.mean(z ** 2) < 2.0
+    assert np.median(se[se > 0] / air[se > 0]) < 0.05
+    z_off, _ = z_scores({"type": "equiangular", "shadows": False})
+    assert np.mean(z_off < 4.0) < 0.95
+
+
+BASELINES = [{"type": "equiangular"}, {"type": "raymarch"}, {"type": "raymarch", "rule": "gauss"}]
+BASELINE_IDS = ["equiangular", "midpoint", "gauss"]
+
+
+@pytest.mark.parametrize("integ", BASELINES, ids=BASELINE_IDS)
+@pytest.mark.parametrize("spot", [False, True], ids=["point", "spot"])
+def test_baseline_shadows_false_is_the_unshadowed_path(integ, spot):
+    """shadows=false leaves the old kernels: on the shadowed scene, segment radiance equals, bit for
+    bit, that of the same fog and light without any shape (a scene that never had visibility work),
+    for the same rays and sampler seed; with shadows on it differs (the sphere's shadow). And the
+    rendered image with shadows=false differs from the shadowed one (the parameter switches)."""
+    rng = np.random.default_rng(5)
+    K = 64
+    o = np.array([0.0, 1.0, 6.0])
+    targets = np.array(BALL_C) + np.array([0.0, -1.5, 0.0]) + rng.normal(size=(K, 3)) * [1.0, 0.6, 1.0]
+    dirs = targets - o
+    dirs /= np.linalg.norm(dirs, axis=1)[:, None]
+
+    def seg(scene):
+        it = scene.integrator()
+        mm = it.model(scene).media[0]
+        O = mi.Point3f(*[mi.Float(np.full(K, c, dtype=np.float32)) for c in o])
+        D = mi.Vector3f(*[mi.Float(dirs[:, k].astype(np.float32)) for k in range(3)])
+        sampler = mi.load_dict({"type": "independent"})
+        sampler.seed(3, K)
+        L = it.segment_radiance(mm, O, D, mi.Float(0.0), mi.Float(np.full(K, 7.0, dtype=np.float32)),
+                                mi.Ray3f(O, D).wavelengths, mi.Bool(True), sampler)
+        return np.asarray(L)
+
+    off = seg(shadow_scene(dict(integ, shadows=False), spot))
+    bare = seg(shadow_scene(integ, spot, shapes=False))
+    on = seg(shadow_scene(integ, spot))
+    assert np.array_equal(off, bare)
+    assert np.abs(on - off).max() > 0.05 * np.abs(off).max()
+    img_off = np.asarray(mi.render(shadow_scene(dict(integ, shadows=False), spot), seed=0, spp=2))
+    img_on = np.asarray(mi.render(shadow_scene(integ, spot), seed=0, spp=2))
+    assert np.all(np.isfinite(img_on)) and not np.array_equal(img_on, img_off)
+
+
+def null_boundary_scene(integrator: dict):
+    """A fog-filled cube (null BSDF, interior medium) seen from outside with a point light inside:
+    medium boundaries only, nothing can shadow."""
+    return mi.load_dict({
+        "type": "scene", "integrator": integrator,
+        "fog": {"type": "homogeneous", "id": "fog", "sigma_t": 0.3, "albedo": 0.8,
+                "phase": {"type": "hg", "g": 0.3}},
+        "box": {"type": "cube", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"},
+                "to_world": mi.ScalarTransform4f().scale(1.5)},
+        "inner": {"type": "sphere", "radius": 0.4, "center": [0.5, 0.8, 0.0], "bsdf": {"type": "null"},
+                  "interior": {"type": "ref", "id": "fog"}, "exterior": {"type": "ref", "id": "fog"}},
+        "light": {"type": "point", "intensity": 10.0, "position": [0.0, 0.4, 0.2]},
+        "sensor": {"type": "perspective", "fov": 50,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 1, 6], target=[0, 0, 0],
+                                                              up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": 2}}})
+
+
+@pytest.mark.parametrize("integ", BASELINES, ids=BASELINE_IDS)
+def test_baseline_null_boundaries_trace_no_visibility(integ):
+    """Null-BSDF boundaries never shadow: with only such shapes, shadows on traces the very
+    kernels of shadows off (same hashes and operation counts in dr.kernel_history, so no any-hit
+    query; one scene, the parameter switched between the renders) and renders the same image bit
+    for bit."""
+    runs = {}
+    scene = null_boundary_scene(integ)
+    mi.render(scene, seed=0, spp=2)  # the scene's own setup kernels run with the first render
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        for sh in (True, False):
+            scene.integrator().shadows = sh
+            dr.kernel_history()
+            img = np.asarray(mi.render(scene, seed=0, spp=2))
+            hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+            runs[sh] = (img, [(k["hash"], k["operation_count"]) for k in hist],
+                        scene.integrator().shadowed())
+    finally:
+        dr.kernel_history()
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert runs[True][2] is False and runs[False][2] is False
+    assert runs[True][1] == runs[False][1] and runs[True][1]
+    assert np.array_equal(runs[True][0], runs[False][0]) and runs[True][0].max() > 0

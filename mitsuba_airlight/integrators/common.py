@@ -57,6 +57,20 @@ class AnalyticBase(mi.SamplingIntegrator):
         Python, so scenes without occluders trace no visibility work at all."""
         return self.shadows and self._model is not None and self._model.occluders.any
 
+    def unless_shadowed(self, lm, o, d, t, value, active):
+        """``value`` where light ``lm`` sees the point ``o + t d`` past the scene's occluders, else 0:
+        one any-hit query per lane (:meth:`shadows.Occluders.visible`, from the light; lanes with a
+        non-finite ``t`` are not queried). The baselines' visibility, per quadrature node or Monte
+        Carlo sample (shadow-mapped ray marching). ``value`` itself, and nothing traced, where
+        :meth:`shadowed` is false. Detached: visibility is a step function of the pose."""
+        if not self.shadowed():
+            return value
+        with dr.suspend_grad():
+            ok = mi.Bool(active) & dr.isfinite(t)
+            x = dr.detach(o) + dr.detach(d) * dr.select(ok, dr.detach(t), 0.0)
+            vis = self._model.occluders.visible(x, dr.detach(lm.position()), ok)
+        return dr.select(vis, value, 0.0)
+
     def lit_pieces(self, lm, o, d, t_in, t_out, mask, sampler):
         """The parts of [t_in, t_out] (the light's cone interval) that light ``lm`` reaches past the
         scene's occluders, as ``[(mask, t_in, t_out), ...]`` over the whole batch: one piece without

@@ -112,6 +112,16 @@ class EquiangularIntegrator(AnalyticBase):
          ``sampler.next_1d()``). The loop is unrolled in Python, so the traced kernel grows
          linearly with it; raise the pixel sample count for more instead. (Default: 1)
 
+     * - shadows
+       - |bool|
+       - Volumetric shadows, as in :ref:`airlight <integrator-airlight>` (the shared parameter): fog
+         that scene geometry hides from a light gets no light from it. Visibility is one any-hit
+         query per distance sample and light (``scene.ray_test`` from the light toward the point, on
+         a scene of the occluders alone: null-BSDF boundaries never shadow), the Monte Carlo
+         counterpart of real-time engines' shadow-mapped ray marching. Scenes without shapes that
+         can shadow trace no query (the kernel is the unshadowed one). ``shadow_samples`` and
+         ``shadow_refine`` are ``airlight``'s and unused here. (Default: |true|)
+
      * - hide_emitters
        - |bool|
        - Hide directly visible emitters. Point and spot lights are never directly visible; kept for
@@ -143,8 +153,9 @@ class EquiangularIntegrator(AnalyticBase):
 
     is unbiased and cancels the :math:`1/r^2` singularity near the light; the phase function and the
     light's intensity (spot falloff included) are evaluated through Mitsuba's own plugins. Its noise
-    comes from the transmittance, the phase lobe and the spot cone (which the sampling ignores).
-    Like ``airlight``, fog between a light and an occluder is lit as if the occluder were absent.
+    comes from the transmittance, the phase lobe, the spot cone and the shadows (all of which the
+    sampling ignores): with ``shadows``, each sample's estimate is multiplied by its visibility
+    (one shadow ray per sample and light), which keeps it unbiased.
 
     The angles are computed from angle-difference formulas relative to the segment start (float32
     keeps their digits for a light close to the ray line or far from the segment). A light on the
@@ -187,6 +198,7 @@ class EquiangularIntegrator(AnalyticBase):
                 dtheta = fr.dtheta
                 t = fr.t_of(xi * dtheta)
                 f, r2, r2_c = scatter_term(mm, lm, fr, d, t, sigma_s, sigma_t, wavelengths, live)
+                f = self.unless_shadowed(lm, o, d, t, f, live)
                 # f / r2 over the density h_c / (dtheta r2_c)
                 est = f * (r2_c / dr.maximum(r2, 1e-30)) * (dtheta / fr.h_c)
                 total += _finite(est, live) * inv_n

@@ -48,6 +48,16 @@ class RaymarchIntegrator(AnalyticBase):
          :math:`\sigma_t = 0`). Finite segments are marched whole. Unused by ``"gauss"``, which
          maps :math:`t_b = \infty` to :math:`\theta_b = \pi/2`. (Default: 1000)
 
+     * - shadows
+       - |bool|
+       - Volumetric shadows, as in :ref:`airlight <integrator-airlight>` (the shared parameter): fog
+         that scene geometry hides from a light gets no light from it. Visibility is one any-hit
+         query per node (step midpoint or Gauss node) and light (``scene.ray_test`` from the light
+         toward the point, on a scene of the occluders alone: null-BSDF boundaries never shadow),
+         the shadow-mapped ray marching of real-time engines. Scenes without shapes that can shadow
+         trace no query (the kernel is the unshadowed one). ``shadow_samples`` and ``shadow_refine``
+         are ``airlight``'s and unused here. (Default: |true|)
+
      * - hide_emitters
        - |bool|
        - Hide directly visible emitters. Point and spot lights are never directly visible; kept for
@@ -79,7 +89,10 @@ class RaymarchIntegrator(AnalyticBase):
     quadrature competitor: in :math:`\theta` the integrand of an isotropic point light is constant
     up to the transmittance, so thin and moderate media converge spectrally (16 nodes reach float32
     rounding in the tests), but it does not resolve the kinks at a spot light's cone edges or a thick
-    medium's transmittance on long angular intervals. The step loop is a symbolic Dr.Jit loop (one
+    medium's transmittance on long angular intervals. With shadows, the integrand is multiplied by the
+    visibility of each node, a step function along the ray: both rules converge only like
+    :math:`1/N` on rays that cross a shadow's edge (the analytic integrator finds the edges
+    instead). The step loop is a symbolic Dr.Jit loop (one
     kernel whatever :math:`N`; the Gauss nodes are gathered from a table), differentiable in both AD
     modes.
 
@@ -134,6 +147,7 @@ class RaymarchIntegrator(AnalyticBase):
                 t = dr.fma(mi.Float(i) + 0.5, dt, t_a)
                 for lm, fr in frames:
                     f, r2, _ = scatter_term(mm, lm, fr, d, t, sigma_s, sigma_t, wavelengths, live)
+                    f = self.unless_shadowed(lm, o, d, t, f, live)
                     L += f * (dt / dr.maximum(r2, 1e-30))
                 return i + 1, L
         else:
@@ -148,6 +162,7 @@ class RaymarchIntegrator(AnalyticBase):
                     half = 0.5 * fr.dtheta
                     t = fr.t_of(dr.fma(half, x, half))
                     f, r2, r2_c = scatter_term(mm, lm, fr, d, t, sigma_s, sigma_t, wavelengths, live)
+                    f = self.unless_shadowed(lm, o, d, t, f, live)
                     # dt / r2_c = dtheta / h_c. A node that float32 puts at theta = pi/2 (many
                     # nodes, t_b = inf) lands at t = inf, where the integrand's limit is 0 (e^{-σt t},
                     # and σs = 0 wherever σt = 0) but r2_c / r2 = inf / inf: it would turn the whole

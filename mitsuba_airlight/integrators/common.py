@@ -129,6 +129,10 @@ class AnalyticBase(mi.SamplingIntegrator):
                 L, _, _ = self.sample(scene, sampler, ray, sensor.get_medium())
                 dr.forward_to(L)
                 dL = dr.grad(L)
+                # evaluated before the splat: on a shadowed scene (lights through _add_light's
+                # scatter_reduce) the splat kernel met the tangent of d image / d albedo unevaluated
+                # ("jit_assemble(): dirty variable", a fatal abort; tests/test_volumetric_shadows.py)
+                dr.eval(dL)
             return self._splat(sensor.film(), spp, pos, dL * weight, mi.Float(0.0), ray.wavelengths)
 
     def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0):

@@ -52,8 +52,11 @@ from mitsuba_airlight.model.lanes import compacted
 #: ending on a surface would otherwise test visibility from the surface itself
 END_INSET = 1e-4
 #: the shadow query (from the light) stops this fraction of the distance short of the tested point: a
-#: point of the segment on a surface (its end at a hit) is not shadowed by that surface itself
-SHADOW_INSET = 1e-4
+#: point of the segment near a surface (its inset end at a hit) is not shadowed by that surface itself
+#: through float32 error (~1e-7 of the distance). Small against END_INSET's move: at 1e-4, fog within
+#: 1e-4 of the distance in front of a wall was lit by a light behind it (a segment fully behind a wall
+#: came out at 1.5e-4 of its unshadowed value instead of 0; tests/test_volumetric_shadows.py)
+SHADOW_INSET = 1e-6
 #: default number of stratified visibility points per segment (N) and of bisection steps per change
 DEFAULT_SAMPLES = 8
 DEFAULT_REFINE = 10

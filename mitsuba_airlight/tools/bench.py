@@ -38,7 +38,7 @@ import numpy as np
 
 from mitsuba_airlight.tools import options
 
-DEFAULT_SCENES = ("point_fog", "hg_halo", "lighthouse", "street")
+DEFAULT_SCENES = ("point_fog", "hg_halo", "lighthouse", "street", "shafts_window", "shafts_room")
 DEFAULT_DEGREES = (2, 4, 6, 8, 12, 16)
 SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"  # the repository's scenes/
 MAX_LANES = 1 << 24

@@ -120,8 +120,9 @@ def test_golden_rays_through_integrator_sample():
         assert e <= bound, (kind, g, e)
 
 
-@pytest.mark.parametrize("variant", ["llvm_ad_mono", "llvm_ad_spectral"])
-def test_other_variants_render(variant):
+def agrees_in_variant(variant, extra=None):
+    """airlight (64 spp, 8 passes) against volpath (4096 spp, 16 passes) by :func:`assert_agrees` in
+    another variant, on fog with HG g = 0.5 and a point light (plus the shapes ``extra``)."""
     prev = mi.variant()
     try:
         mi.set_variant(variant)
@@ -129,7 +130,7 @@ def test_other_variants_render(variant):
         d = {"type": "scene", "fog": {"type": "homogeneous", "sigma_t": 0.3, "albedo": 0.8,
                                       "phase": {"type": "hg", "g": 0.5}},
              "sensor": camera(res=24), "integrator": {"type": "airlight"},
-             "light": {"type": "point", "position": [0.4, 0.2, 0], "intensity": 3.0}}
+             "light": {"type": "point", "position": [0.4, 0.2, 0], "intensity": 3.0}, **(extra or {})}
         a = render(mi.load_dict(d), spp=64, passes=8, progress=False)
         d["integrator"] = {"type": "volpath", "max_depth": 2}
         v = render(mi.load_dict(d), spp=16 * 256, passes=16, progress=False)
@@ -137,6 +138,11 @@ def test_other_variants_render(variant):
     finally:
         mi.set_variant(prev)
         mitsuba_airlight.register()
+
+
+@pytest.mark.parametrize("variant", ["llvm_ad_mono", "llvm_ad_spectral"])
+def test_other_variants_render(variant):
+    agrees_in_variant(variant)
 
 
 def test_reads_parameters_at_render_time():

@@ -25,7 +25,7 @@ from mitsuba_airlight import reference
 from mitsuba_airlight.model import shadows
 from mitsuba_airlight.tools.render import render
 
-from test_integrator import SCENES, assert_agrees, camera, fog
+from test_integrator import SCENES, agrees_in_variant, assert_agrees, camera, fog
 
 mi.set_variant("llvm_ad_rgb")
 mitsuba_airlight.register()
@@ -471,22 +471,8 @@ def test_validation_scenes_with_occluder_agree_with_volpath(name):
 @pytest.mark.parametrize("variant", ["llvm_ad_mono", "llvm_ad_spectral"])
 def test_occluded_scene_other_variants(variant):
     """camera_in_fog with its occluder (scalar coefficients, HG g = 0.5) in mono and spectral."""
-    prev = mi.variant()
-    try:
-        mi.set_variant(variant)
-        mitsuba_airlight.register()
-        d = {"type": "scene", "fog": {"type": "homogeneous", "sigma_t": 0.3, "albedo": 0.8,
-                                      "phase": {"type": "hg", "g": 0.5}},
-             "sensor": camera(res=24), "integrator": {"type": "airlight"},
-             "light": {"type": "point", "position": [0.4, 0.2, 0], "intensity": 3.0},
-             "occluder": {"type": "sphere", "center": [0.05, 0.05, -0.1], "radius": 0.2, "bsdf": {"type": "diffuse"}}}
-        a = render(mi.load_dict(d), spp=64, passes=8, progress=False)
-        d["integrator"] = {"type": "volpath", "max_depth": 2}
-        v = render(mi.load_dict(d), spp=16 * 256, passes=16, progress=False)
-        assert_agrees(variant, a, v)
-    finally:
-        mi.set_variant(prev)
-        mitsuba_airlight.register()
+    agrees_in_variant(variant, {"occluder": {"type": "sphere", "center": [0.05, 0.05, -0.1], "radius": 0.2,
+                                             "bsdf": {"type": "diffuse"}}})
 
 
 # ---------------------------------------------------------------------------------------------

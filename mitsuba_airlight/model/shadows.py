@@ -1,5 +1,6 @@
 r"""Volumetric shadows: the parts of a camera-ray segment that a point light reaches past the scene's
-geometry, as a list of lit intervals (the building block of issue 14; not yet used by the integrators).
+geometry, as a list of lit intervals (``airlight`` integrates them through ``AnalyticBase.lit_pieces``;
+the baselines query visibility per node instead, ``AnalyticBase.unless_shadowed``).
 
 Along :math:`x(t) = o + t d` on :math:`[t_a, t_b]` with a light at :math:`p`, the lit set is
 :math:`\{t : \text{the segment } x(t) \to p \text{ crosses no occluder}\}`; the dual formulation

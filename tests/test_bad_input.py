@@ -141,6 +141,55 @@ def test_validate_accepts_valid_scenes_and_honours_unsupported_ignore():
                                                                               "unsupported": "ignore"})))
 
 
+def _fog_in_glass(bsdf, integrator=None):
+    """Camera in vacuum, a sphere of fog behind a ``bsdf`` boundary, the lamp inside it."""
+    return mi.load_dict({
+        "type": "scene", "integrator": integrator or {"type": "airlight"},
+        "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 4, "height": 4},
+                   "to_world": mi.ScalarTransform4f().look_at([0, 0, -5], [0, 0, 0], [0, 1, 0])},
+        "inside": {"type": "homogeneous", "id": "inside", "sigma_t": 0.5, "albedo": 0.9},
+        "ball": {"type": "sphere", "radius": 1.5, "bsdf": bsdf, "interior": {"type": "ref", "id": "inside"}},
+        "light": {"type": "point", "position": [0, 0, 0], "intensity": 5.0}})
+
+
+@pytest.mark.parametrize("bsdf", [{"type": "dielectric"}, {"type": "roughdielectric"},
+                                  {"type": "thindielectric"}], ids=lambda b: b["type"])
+def test_medium_behind_a_refracting_boundary_is_named(bsdf):
+    """volpath refracts at a dielectric medium boundary; the model follows null boundaries only, so
+    the fog inside would render black: refused, naming the shape, the BSDF and the way out."""
+    assert_names(render_error(_fog_in_glass(bsdf)), "airlight", "Sphere", "non-null BSDF", "Dielectric",
+                 "null", 'unsupported="ignore"')
+
+
+def test_medium_behind_a_refracting_boundary_ignored_on_request():
+    """With unsupported="ignore" the scene is accepted and the boundary listed as rendered opaque."""
+    from mitsuba_airlight.model.scene import SceneModel
+    scene = _fog_in_glass({"type": "dielectric"}, {"type": "airlight", "unsupported": "ignore"})
+    mitsuba_airlight.validate(scene)
+    ignored = SceneModel(scene, unsupported="ignore").ignored
+    assert len(ignored) == 1 and "Sphere" in ignored[0] and "opaque" in ignored[0], ignored
+
+
+@pytest.mark.parametrize("bsdf, null", [({"type": "null"}, True), ({"type": "diffuse"}, False),
+                                         ({"type": "dielectric"}, False),
+                                         ({"type": "mask", "opacity": 0.5, "bsdf": {"type": "diffuse"}}, False)],
+                         ids=["null", "diffuse", "dielectric", "mask"])
+def test_null_boundaries_are_recognised(bsdf, null):
+    """Only Mitsuba's null BSDF is a pure pass-through boundary (a mask has a null lobe but is partly opaque)."""
+    from mitsuba_airlight.model.scene import _is_null_bsdf
+    assert _is_null_bsdf(mi.load_dict(bsdf)) is null
+
+
+def test_opaque_shapes_in_fog_are_fine():
+    """A diffuse shape whose exterior is the fog (as Mitsuba scenes declare objects in a medium) is
+    not a boundary the model cannot follow: accepted."""
+    scene = mi.load_dict(scene_dict(extra={"ball": {"type": "sphere", "radius": 0.3, "center": [0, 0, 2],
+                                                     "bsdf": {"type": "diffuse"},
+                                                     "exterior": {"type": "ref", "id": "fog"}}}))
+    mitsuba_airlight.validate(scene)
+    assert np.all(np.isfinite(np.array(mi.render(scene, spp=4))))
+
+
 def test_rgb_albedo_above_one_rejected_by_mitsuba():
     with pytest.raises(RuntimeError) as ei:
         mi.load_dict(scene_dict({"type": "homogeneous", "sigma_t": 0.5,

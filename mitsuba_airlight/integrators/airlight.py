@@ -136,7 +136,7 @@ class AirlightIntegrator(AnalyticBase):
 
     def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active, sampler=None):
         """Single scattering from the lights of medium ``mm`` along [t_a, t_b] of ray (o, d)."""
-        sigma_s, sigma_t = medium_coefficients(mi.MediumPtr(mm.medium), o, wavelengths, active)
+        sigma_s, sigma_t = medium_coefficients(mm.medium, o, wavelengths, active)  # a direct call, no vcall
         grey = mm.grey()
         st = spectrum_channels(sigma_t)
         med = dual.Medium([st[0]] if grey else st, spectrum_channels(sigma_s))

@@ -187,7 +187,7 @@ class EquiangularIntegrator(AnalyticBase):
 
     def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active, sampler):
         """Equiangular estimate of single scattering from the lights of ``mm`` along [t_a, t_b]."""
-        sigma_s, sigma_t = medium_coefficients(mi.MediumPtr(mm.medium), o, wavelengths, active)
+        sigma_s, sigma_t = medium_coefficients(mm.medium, o, wavelengths, active)  # a direct call, no vcall
         live = active & (t_b > t_a)
         total = mi.Spectrum(0.0)
         frames = [(lm, equiangular_frame(o, d, lm.position(), t_a, t_b)) for lm in mm.lights]

@@ -133,7 +133,7 @@ class RaymarchIntegrator(AnalyticBase):
 
     def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active, sampler=None):
         """Fixed-rule quadrature of single scattering from the lights of ``mm`` along [t_a, t_b]."""
-        sigma_s, sigma_t = medium_coefficients(mi.MediumPtr(mm.medium), o, wavelengths, active)
+        sigma_s, sigma_t = medium_coefficients(mm.medium, o, wavelengths, active)  # a direct call, no vcall
         live = active & (t_b > t_a)
         frames = [(lm, equiangular_frame(o, d, lm.position(), t_a, t_b)) for lm in mm.lights]
         N = self.steps

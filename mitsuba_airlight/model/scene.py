@@ -46,8 +46,10 @@ def _values(x) -> np.ndarray:
 
 
 def _is_null_bsdf(bsdf) -> bool:
+    # Mitsuba 3.9.1 names it "Null" (the check for "NullBSDF" alone never matched); a "mask" BSDF
+    # also has a null lobe but is partly opaque: not a pure pass-through
     return bsdf is not None and mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null) and \
-        bsdf.class_name() == "NullBSDF"
+        bsdf.class_name() in ("Null", "NullBSDF")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -136,7 +138,8 @@ class MediumModel:
 
 
 def medium_coefficients(medium_ptr, p, wavelengths, active):
-    """(σ_s, σ_t) spectra of the medium behind each lane's pointer, at point ``p``."""
+    """(σ_s, σ_t) spectra at point ``p`` of the medium behind each lane's pointer (a ``MediumPtr``: a
+    virtual call) or of one medium (a ``Medium``: a direct call, cheaper)."""
     mei = dr.zeros(mi.MediumInteraction3f)
     mei.p = p
     mei.wavelengths = wavelengths
@@ -383,7 +386,30 @@ class SceneModel:
                 mm.validate()
                 self.media.append(mm)
         self.camera_medium = scene.sensors()[0].get_medium() if scene.sensors() else None
+        self._check_boundaries(unsupported)
         self._assign_lights()
+
+    def _check_boundaries(self, unsupported: str) -> None:
+        """A medium bounded by a shape whose BSDF transmits but is not null (a dielectric with an
+        ``interior`` medium): volpath refracts camera and light rays there; the model follows rays through null
+        boundaries only and would stop at it (the medium behind it black). Refused by name, or with
+        ``unsupported="ignore"`` rendered as the model can (that boundary opaque)."""
+        for sh in self.scene.shapes():
+            bsdf = sh.bsdf()
+            # an opaque shape in fog (exterior medium, diffuse) is fine: nothing crosses it
+            if not (sh.interior_medium() or sh.exterior_medium()) or bsdf is None or _is_null_bsdf(bsdf) \
+                    or not mi.has_flag(bsdf.flags(), mi.BSDFFlags.Transmission):
+                continue
+            name, bsdf = _name(sh), bsdf.class_name()
+            if unsupported == "ignore":
+                self.ignored.append(f"{name}: medium boundary with {bsdf} (rendered opaque)")
+                continue
+            raise SceneError(
+                f"airlight: shape {name} bounds a participating medium with a non-null BSDF ({bsdf}); "
+                f"the analytic model follows rays through null-BSDF medium boundaries only (volpath "
+                f"refracts them here), so the medium behind it would render black; use a 'null' BSDF "
+                f"for the boundary, or set the integrator parameter unsupported=\"ignore\" to render it "
+                f"as an opaque surface")
 
     def medium_model(self, m) -> Optional[MediumModel]:
         for mm in getattr(self, "media", []):

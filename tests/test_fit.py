@@ -6,7 +6,6 @@ outside, a point light inside, a diffuse floor. The fit renders 4 stratum centre
 albedo 0.75 -> 0.62, g 0.3 -> -0.19) and runs Adam on log sigma_t, logit albedo, atanh g.
 """
 import json
-import math
 import subprocess
 import sys
 from pathlib import Path

@@ -31,13 +31,12 @@ from __future__ import annotations
 
 import math
 
-import drjit as dr
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, Phase, given, note, settings
 from hypothesis import strategies as st
 
-from mitsuba_airlight.core import angular, dual
+from mitsuba_airlight.core import dual
 from mitsuba_airlight.reference import rays as hard_rays
 from mitsuba_airlight.reference.rays import FLT_MAX, FLT_MIN, case_reference, excluded, geometry, hg_bound
 

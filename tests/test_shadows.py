@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import math
 
-import drjit as dr
 import numpy as np
-import pytest
 
 import mitsuba as mi
 

@@ -48,7 +48,6 @@ against a plain-t brute force on ~2000 random rays (thick, thin, |g| up to 0.999
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
 
 import numpy as np
 from scipy.integrate import quad

@@ -1,4 +1,4 @@
-"""Lit intervals of camera-ray segments past scene geometry (mitsuba_airlight/model/shadows.py), against
+"""Lit intervals by sampled visibility (mitsuba_airlight/model/shadows.py, ``exact=False``), against
 float64 geometry computed here in numpy: a sphere's shadow along a line is one interval (the shadow
 volume of a convex body from a point light is convex), found by dense sampling of the exact
 segment-sphere test. Checked: the lit set's measure in the equiangular angle theta agrees to the
@@ -89,7 +89,7 @@ def theta_measure(t_in, t_out, lit, t_h, h):
 
 def test_sphere_shadow_matches_float64_geometry():
     scene = scene_with(sphere())
-    occ = shadows.Occluders.of(scene)
+    occ = shadows.Occluders.of(scene, exact=False)
     o, d = shadow_rays(600, 3)
     t_b = first_hit(scene, o, d)
     xi = np.random.default_rng(4).uniform(size=len(o))
@@ -121,7 +121,7 @@ def test_segment_behind_a_wall_is_unlit():
     """A point light behind a wall larger than the view: every segment on the other side is dark."""
     wall = {"type": "rectangle", "bsdf": {"type": "diffuse"},
             "to_world": mi.ScalarTransform4f().translate([0, 0, 2]).scale(50)}
-    occ = shadows.Occluders.of(scene_with(wall))
+    occ = shadows.Occluders.of(scene_with(wall), exact=False)
     rng = np.random.default_rng(1)
     n = 64
     o = np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-3, 3, n), np.full(n, -1.0)])
@@ -137,7 +137,7 @@ def test_thin_shadow_is_caught_in_expectation_over_the_jitter():
     missed or found; averaged over jitters the lit measure converges to the exact one."""
     r = 0.12
     small = {"type": "sphere", "center": [0.0, 0.0, 0.0], "radius": r, "bsdf": {"type": "diffuse"}}
-    occ = shadows.Occluders.of(scene_with(small))
+    occ = shadows.Occluders.of(scene_with(small), exact=False)
     p = np.array([0.0, 1.0, 0.0])
     o, d = np.array([[-20.0, -1.0, 0.0]]), np.array([[1.0, 0.0, 0.0]])
     ref, span, h, t_h = lit_theta_measure_ref(o[0], d[0], 0.0, 40.0, p, c=np.zeros(3), r=r)
@@ -156,7 +156,7 @@ def test_thin_shadow_is_caught_in_expectation_over_the_jitter():
 def test_without_occluders_no_visibility_work():
     """Only null-BSDF boundaries (a fog box): nothing can shadow, the segment comes back whole."""
     box = {"type": "cube", "bsdf": {"type": "null"}}
-    occ = shadows.Occluders.of(scene_with(box))
+    occ = shadows.Occluders.of(scene_with(box), exact=False)
     assert not occ.any
     o, d = shadow_rays(16, 5)
     t_in, t_out, lit, changes = ours(occ, o, d, np.full(16, 7.0), P, np.full(16, 0.5))
@@ -167,9 +167,9 @@ def test_without_occluders_no_visibility_work():
 def test_null_boundaries_never_shadow():
     """A fog box around the sphere: only the sphere shadows (the same intervals as without the box)."""
     box = {"type": "cube", "bsdf": {"type": "null"}, "to_world": mi.ScalarTransform4f().scale(3)}
-    occ = shadows.Occluders.of(scene_with(box, sphere()))
+    occ = shadows.Occluders.of(scene_with(box, sphere()), exact=False)
     assert occ.any and len(occ.names) == 1
-    ref_occ = shadows.Occluders.of(scene_with(sphere()))
+    ref_occ = shadows.Occluders.of(scene_with(sphere()), exact=False)
     o, d = shadow_rays(64, 6)
     t_b = np.full(64, np.inf)
     xi = np.full(64, 0.37)
@@ -180,7 +180,7 @@ def test_null_boundaries_never_shadow():
 
 
 def test_rays_far_from_the_occluders_skip_the_visibility_queries():
-    occ = shadows.Occluders.of(scene_with(sphere()))
+    occ = shadows.Occluders.of(scene_with(sphere()), exact=False)
     p = mi.Point3f(100.0, 0.0, 0.0)
     far = occ.may_shadow(p, mi.Point3f(100.0, 5.0, 0.0), mi.Point3f(100.0, 10.0, 0.0))
     near = occ.may_shadow(p, mi.Point3f(-5.0, 0.0, 0.0), mi.Point3f(-5.0, 1.0, 0.0))

@@ -54,9 +54,14 @@ def wall(z, scale=100.0, offset=(0.0, 0.0)):
     return black({"type": "rectangle", "to_world": T().translate([offset[0], offset[1], z]).scale(scale)})
 
 
-def ray_scene(lights, shapes, integrator=None, res=8):
+#: the two ways of finding lit intervals: convex occluders in closed form (the default) and sampled
+#: visibility (any shape)
+METHODS = {"exact": {"type": "airlight"}, "sampled": {"type": "airlight", "shadow_exact": False}}
+
+
+def ray_scene(lights, shapes, integrator=None, res=8, method="exact"):
     d = {"type": "scene", "fog": fog(ST, albedo=ALB), "sensor": camera(res=res),
-         "integrator": integrator or {"type": "airlight"}}
+         "integrator": integrator or METHODS[method]}
     d.update({f"light_{i}": l for i, l in enumerate(lights)})
     d.update({f"shape_{i}": s for i, s in enumerate(shapes)})
     return mi.load_dict(d)
@@ -192,7 +197,8 @@ def _wall_rays(n=48, seed=1):
     return f32(np.tile(CAM, (n, 1)), directions(CAM, targets))
 
 
-def test_light_behind_wall_is_exactly_dark_and_a_light_in_front_exact():
+@pytest.mark.parametrize("method", list(METHODS))
+def test_light_behind_wall_is_exactly_dark_and_a_light_in_front_exact(method):
     """A point light behind an infinite (100 x 100) black wall: every camera-ray segment (camera to
     wall) is fully shadowed, the whole light contributes exactly 0 (ray level, 4 jitters per ray,
     and the rendered image). With a second, unshadowed light in front of the wall, each ray equals
@@ -201,11 +207,11 @@ def test_light_behind_wall_is_exactly_dark_and_a_light_in_front_exact():
     of the tested point) fog within that distance in front of the wall was lit through it, and the
     light behind the wall gave 1.1e-4 to 1.6e-4 of its unshadowed value on 16 of 48 rays; 1e-6 now."""
     o, d = _wall_rays()
-    alone = ray_scene([point(PA, IA)], [wall(-1.0)])
+    alone = ray_scene([point(PA, IA)], [wall(-1.0)], method=method)
     assert np.all(trace(alone, o, d, spp=4) == 0.0)
     img = np.asarray(mi.render(alone, spp=4))
     assert np.all(img == 0.0)
-    both = ray_scene([point(PA, IA), point(PB, IB)], [wall(-1.0)])
+    both = ray_scene([point(PA, IA), point(PB, IB)], [wall(-1.0)], method=method)
     got = trace(both, o, d, spp=4)
     ref = np.array([ref_pieces(o[i], d[i], [(0.0, plane_hit(o[i], d[i], 2, -1.0))], PB, IB)
                     for i in range(len(o))])
@@ -233,7 +239,7 @@ def _thin_rays(n=32, seed=2):
 
 
 def test_thin_occluder_error_falls_with_spp():
-    """A sphere of radius 0.04 at 0.5 from the light (it subtends 0.16 rad at the lamp) shadows 32 rays
+    """Sampled visibility (``shadow_exact`` false). A sphere of radius 0.04 at 0.5 from the light (it subtends 0.16 rad at the lamp) shadows 32 rays
     to infinity whose angle ranges are ~2.4 rad: the visibility spacing (0.3 rad at N = 8) is about
     twice the shadow's width in theta, so the shadow is found at some jitters only (widened to one
     spacing when found). Exact: float64 quadrature over [0, inf) minus the float64 shadow interval.
@@ -247,7 +253,7 @@ def test_thin_occluder_error_falls_with_spp():
     it falls as 1/sqrt(spp), no bias seen at this level."""
     o, d = _thin_rays()
     scene = ray_scene([point(THIN_P, THIN_I)], [black({"type": "sphere", "center": THIN_C.tolist(),
-                                                       "radius": THIN_R})])
+                                                       "radius": THIN_R})], method="sampled")
     exact = []
     widths = []
     for i in range(len(o)):
@@ -277,10 +283,30 @@ def test_thin_occluder_error_falls_with_spp():
     assert rms[64] <= 2 * se[64]
 
 
+def test_thin_occluder_in_closed_form_is_exact_at_one_spp():
+    """The same thin sphere and rays with its shadow in closed form (the default): no jitter, so every
+    ray at 1 spp equals the float64 value (quadrature over [0, inf) minus the float64 shadow interval)
+    to F32_RTOL of the unshadowed value; and the shadow is really there (each ray darker by > 1 %)."""
+    o, d = _thin_rays()
+    scene = ray_scene([point(THIN_P, THIN_I)], [black({"type": "sphere", "center": THIN_C.tolist(),
+                                                       "radius": THIN_R})])
+    got = trace(scene, o, d, spp=1)[:, 0, 0]
+    worst = 0.0
+    for i in range(len(o)):
+        sh = sphere_shadow(o[i], d[i], math.inf, THIN_P, THIN_C, THIN_R)
+        exact = ref_pieces(o[i], d[i], lit_minus(math.inf, sh), THIN_P, THIN_I)
+        full = ref_pieces(o[i], d[i], [(0.0, math.inf)], THIN_P, THIN_I)
+        assert exact < 0.99 * full
+        worst = max(worst, abs(got[i] - exact) / full)
+    print("thin occluder in closed form: worst |err| / unshadowed", worst)
+    assert worst <= F32_RTOL
+
+
 # ---------------------------------------------------------------------------------------------
 # 3. grazing visibility
 # ---------------------------------------------------------------------------------------------
-def test_light_just_above_floor():
+@pytest.mark.parametrize("method", list(METHODS))
+def test_light_just_above_floor(method):
     """A light 1e-4 above a black floor (y = -1, 12 x 12): the floor never shadows fog above it (a
     plane, light and segment on the same side), so each camera ray (ending on the floor, or passing
     over it to infinity) equals the unshadowed float64 value to F32_RTOL; the shadow queries graze the
@@ -291,7 +317,8 @@ def test_light_just_above_floor():
     targets = np.c_[rng.uniform(-2, 2, n), rng.uniform(-1.3, -0.5, n), rng.uniform(-3, 1, n)]
     o, d = f32(np.tile(CAM, (n, 1)), directions(CAM, targets))
     scene = ray_scene([point(p, 3.0)], [black({"type": "rectangle", "to_world":
-                                               T().translate([0, -1, 0]).rotate([1, 0, 0], -90).scale(6)})])
+                                               T().translate([0, -1, 0]).rotate([1, 0, 0], -90).scale(6)})],
+                      method=method)
     got = trace(scene, o, d, spp=4)
     ref = np.array([ref_pieces(o[i], d[i], [(0.0, plane_hit(o[i], d[i], 1, -1.0, half=6.0))], p, 3.0)
                     for i in range(n)])
@@ -300,8 +327,9 @@ def test_light_just_above_floor():
     assert rel.max() <= F32_RTOL
 
 
+@pytest.mark.parametrize("method", list(METHODS))
 @pytest.mark.parametrize("cam_h", [1e-2, 1e-3, 1e-4])
-def test_grazing_rays_ending_on_a_lit_floor_are_not_self_shadowed(cam_h):
+def test_grazing_rays_ending_on_a_lit_floor_are_not_self_shadowed(cam_h, method):
     """Camera ``cam_h`` above a black floor lit from 1 above it, rays meeting the floor 1 to 10 away
     (incidence down to 1e-5 rad): the segments end on the floor, which cannot shadow them (light and
     segment on one side of a plane), so the shadowed render must equal the unshadowed one (same
@@ -316,15 +344,16 @@ def test_grazing_rays_ending_on_a_lit_floor_are_not_self_shadowed(cam_h):
     targets = np.c_[dist * np.sin(ang), np.full(n, -1.0), cam[2] - dist * np.cos(ang)]
     o, d = f32(np.tile(cam, (n, 1)), directions(cam, targets))
     floor_ = black({"type": "rectangle", "to_world": T().translate([0, -1, 0]).rotate([1, 0, 0], -90).scale(12)})
-    on = trace(ray_scene([point(p, 3.0)], [floor_]), o, d, spp=4)
+    on = trace(ray_scene([point(p, 3.0)], [floor_], method=method), o, d, spp=4)
     off = trace(ray_scene([point(p, 3.0)], [floor_], {"type": "airlight", "shadows": False}), o, d, spp=4)
     assert np.all(off > 0)
     print("grazing, camera", cam_h, "above: worst rel. difference shadows on/off", (np.abs(on - off) / off).max())
     assert np.all(np.abs(on - off) <= 1e-6 * off)
 
 
+@pytest.mark.parametrize("method", list(METHODS))
 @pytest.mark.parametrize("delta", [1e-3, -1e-3, 1e-5, -1e-5])
-def test_ray_along_half_plane_shadow_boundary(delta):
+def test_ray_along_half_plane_shadow_boundary(delta, method):
     """A half-plane wall (z = 0, x >= 0; a 4 x 4 square that every query from these rays meets inside) with the light at (-1, y, -1) behind it: in front of it
     (z > 0) the shadow is exactly x > z. Rays in the plane x - z = delta (parallel to the boundary
     plane, at delta / sqrt 2 from it) run to infinity along the shadow boundary: on the shadow side
@@ -346,7 +375,7 @@ def test_ray_along_half_plane_shadow_boundary(delta):
     assert np.all(d[:, 0] == d[:, 2])
     # a 4 x 4 wall, x in [0, 4] (float32 resolves its edge to ~2.4e-7): every segment from a point of
     # these rays to the light crosses z = 0 within it, so it acts as the half-plane x >= 0
-    scene = ray_scene([point(p, 3.0)], [wall(0.0, scale=2.0, offset=(2.0, 0.0))])
+    scene = ray_scene([point(p, 3.0)], [wall(0.0, scale=2.0, offset=(2.0, 0.0))], method=method)
     got = trace(scene, o, d, spp=4)[..., 0]
     full = np.array([ref_pieces(o[i], d[i], [(0.0, math.inf)], p, 3.0) for i in range(n)])
     if delta > 0:
@@ -365,13 +394,15 @@ SPOT_TARGET = np.array([0.3, -1.0, 0.0])
 SPOT_C, SPOT_R = np.array([0.15, 0.7, 0.0]), 0.25
 
 
-def test_spot_cone_partly_blocked():
+@pytest.mark.parametrize("method", list(METHODS))
+def test_spot_cone_partly_blocked(method):
     """A spot (cutoff 30 deg, beam 20 deg) whose cone a sphere covers in part (radius 0.25, 0.8 below
     the spot, off its axis: it subtends ~36 deg of the 60 deg cone), camera rays ending on a black
     floor. Exact: the float64 quadrature with the spot's falloff over [0, t_floor] minus the sphere's
     float64 shadow interval. The shadow is wider than the spacing, so only the refinement tolerance
     (THETA_TOL in theta at each end) and float32 remain: each ray must lie between the references
-    with the shadow widened and narrowed by THETA_TOL, to F32_RTOL (relative to the unshadowed value)."""
+    with the shadow widened and narrowed by THETA_TOL, to F32_RTOL (relative to the unshadowed value);
+    with the sphere's shadow in closed form (method 'exact') within F32_RTOL of the exact value."""
     axis = (SPOT_TARGET - SPOT_P) / np.linalg.norm(SPOT_TARGET - SPOT_P)
     spot = {"axis": axis, "cutoff": 30.0, "beam": 20.0}
     light = {"type": "spot", "to_world": T().look_at(SPOT_P.tolist(), SPOT_TARGET.tolist(), [0, 0, 1]),
@@ -381,15 +412,16 @@ def test_spot_cone_partly_blocked():
     gx, gy = np.meshgrid(np.linspace(-0.9, 1.2, 8), np.linspace(-1.0, 0.8, 8))
     targets = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
     o, d = f32(np.tile(CAM, (len(targets), 1)), directions(CAM, targets))
-    scene = ray_scene([light], [floor_, sph])
+    scene = ray_scene([light], [floor_, sph], method=method)
     got = trace(scene, o, d, spp=4)[..., 0]
+    tol_theta = THETA_TOL if method == "sampled" else 0.0    # the exact sphere shadow: float32 only
     n_shadowed, worst = 0, 0.0
     for i in range(len(o)):
         t_b = min(plane_hit(o[i], d[i], 1, -1.0, half=6.0), sphere_hit(o[i], d[i], SPOT_C, SPOT_R))
         sh = sphere_shadow(o[i], d[i], t_b, SPOT_P, SPOT_C, SPOT_R)
         full = ref_pieces(o[i], d[i], [(0.0, t_b)], SPOT_P, 8.0, spot)
-        lo = ref_pieces(o[i], d[i], lit_minus(t_b, sh, THETA_TOL), SPOT_P, 8.0, spot)
-        hi = ref_pieces(o[i], d[i], lit_minus(t_b, sh, -THETA_TOL), SPOT_P, 8.0, spot)
+        lo = ref_pieces(o[i], d[i], lit_minus(t_b, sh, tol_theta), SPOT_P, 8.0, spot)
+        hi = ref_pieces(o[i], d[i], lit_minus(t_b, sh, -tol_theta), SPOT_P, 8.0, spot)
         exact = ref_pieces(o[i], d[i], lit_minus(t_b, sh), SPOT_P, 8.0, spot)
         if sh is not None and full > 0 and exact < 0.98 * full:
             n_shadowed += 1

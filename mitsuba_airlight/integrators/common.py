@@ -28,6 +28,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         self.shadows = bool(props.get("shadows", True))
         self.shadow_samples = int(props.get("shadow_samples", shadows.DEFAULT_SAMPLES))
         self.shadow_refine = int(props.get("shadow_refine", shadows.DEFAULT_REFINE))
+        self.shadow_exact = bool(props.get("shadow_exact", True))
         if not 1 <= self.shadow_samples <= 64:
             raise SceneError(f"{self.class_name_short()}: parameter 'shadow_samples' must lie in [1, 64], "
                              f"got {self.shadow_samples}")
@@ -36,6 +37,7 @@ class AnalyticBase(mi.SamplingIntegrator):
                              f"got {self.shadow_refine}")
         self._model = None
         self._model_scene = None
+        self._occluders = None
 
     @classmethod
     def class_name_short(cls) -> str:
@@ -49,13 +51,19 @@ class AnalyticBase(mi.SamplingIntegrator):
             if self.shadows:
                 # built here, before any trace: building the occluders' scene inside the first
                 # sample() trace changed that trace, so the second render compiled its kernels again
-                self._model.occluders  # noqa: B018
+                self._occluders = self._model.occluders(self.shadow_exact)
         return self._model
+
+    def _refresh_occluders(self):
+        """Read the convex occluders' geometry again (before tracing: ``params.update()`` may have
+        moved them, and a host read inside a trace would change it)."""
+        if self._occluders is not None:
+            self._occluders = self._occluders.refreshed()
 
     def shadowed(self) -> bool:
         """Whether the current scene's geometry can shadow its fog (and shadows are on): decided in
         Python, so scenes without occluders trace no visibility work at all."""
-        return self.shadows and self._model is not None and self._model.occluders.any
+        return self.shadows and self._occluders is not None and self._occluders.any
 
     def unless_shadowed(self, lm, o, d, t, value, active):
         """``value`` where light ``lm`` sees the point ``o + t d`` past the scene's occluders, else 0:
@@ -68,7 +76,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         with dr.suspend_grad():
             ok = mi.Bool(active) & dr.isfinite(t)
             x = dr.detach(o) + dr.detach(d) * dr.select(ok, dr.detach(t), 0.0)
-            vis = self._model.occluders.visible(x, dr.detach(lm.position()), ok)
+            vis = self._occluders.visible(x, dr.detach(lm.position()), ok)
         return dr.select(vis, value, 0.0)
 
     def lit_pieces(self, lm, o, d, t_in, t_out, mask, sampler):
@@ -81,8 +89,8 @@ class AnalyticBase(mi.SamplingIntegrator):
         F = type(o.x)
         xi = sampler.next_1d(mask) if sampler is not None else F(0.5)
         with dr.suspend_grad():
-            iv = shadows.lit_intervals(self._model.occluders, dr.detach(o), dr.detach(d), t_in, t_out,
-                                       dr.detach(broadcast(lm.position(), dr.width(o))), xi,
+            iv = shadows.lit_intervals(self._occluders, dr.detach(o), dr.detach(d), t_in, t_out,
+                                       dr.detach(lm.position()), xi,
                                        self.shadow_samples, self.shadow_refine, mask)
             dr.eval(iv.t_in, iv.t_out, iv.lit)
         return [(mask & lit, a, b) for a, b, lit in zip(iv.t_in, iv.t_out, iv.lit)]
@@ -91,6 +99,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         # Build and validate the scene model before tracing: doing it inside the first sample()
         # call changed that trace (host reads mid-trace), so render 2 compiled a second kernel.
         self.model(scene)
+        self._refresh_occluders()
         return super().render(scene, sensor, seed, spp, develop, evaluate)
 
     # -- derivatives (mi.render(scene, params) routes dr.forward / dr.backward here) --
@@ -108,6 +117,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         if isinstance(sensor, int):
             sensor = scene.sensors()[sensor]
         self.model(scene)
+        self._refresh_occluders()
         sampler, spp = ADIntegrator.prepare(self, sensor, seed, spp, [])
         ray, weight, pos = ADIntegrator.sample_rays(self, scene, sensor, sampler)
         return sensor, sampler, spp, ray, weight, pos

@@ -449,12 +449,13 @@ class SceneModel:
                     f"model needs each light inside the medium it lights (its light would reach the fog "
                     f"only through a medium boundary)")
 
-    @property
-    def occluders(self):
-        """The shapes that can shadow the fog (:class:`shadows.Occluders`), found once per scene."""
-        if getattr(self, "_occluders", None) is None:
-            self._occluders = Occluders.of(self.scene)
-        return self._occluders
+    def occluders(self, exact: bool = True):
+        """The shapes that can shadow the fog (:class:`shadows.Occluders`; ``exact``: convex ones in
+        closed form), found once per scene."""
+        cache = self.__dict__.setdefault("_occluders", {})
+        if exact not in cache:
+            cache[exact] = Occluders.of(self.scene, exact)
+        return cache[exact]
 
     def has_surfaces(self) -> bool:
         return any(not _is_null_bsdf(sh.bsdf()) for sh in self.scene.shapes())

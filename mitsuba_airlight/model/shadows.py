@@ -47,6 +47,8 @@ import drjit as dr
 import mitsuba as mi
 
 from mitsuba_airlight.core.geometry import Geometry
+from mitsuba_airlight.errors import SceneError
+from mitsuba_airlight.model import shadow_volumes
 from mitsuba_airlight.model.lanes import compacted
 
 #: the segment's end points are tested this fraction of the angle range inside the segment: a segment
@@ -58,6 +60,17 @@ END_INSET = 1e-4
 #: 1e-4 of the distance in front of a wall was lit by a light behind it (a segment fully behind a wall
 #: came out at 1.5e-4 of its unshadowed value instead of 0; tests/test_volumetric_shadows.py)
 SHADOW_INSET = 1e-6
+#: a lit gap between closed-form shadows (or a shadow and the segment's end) narrower than this fraction
+#: of its distance along the ray is float32 rounding, not light: a camera ray ending on an occluder
+#: meets its plane at a t that differs from the hit distance by ~1e-7 relative (a segment fully behind
+#: a wall kept a 2e-9 sliver of light), and boxes that touch leave a gap of that size between them
+GAP_TOL = 1e-5
+#: a closed-form shadow reaching within this fraction of a bounded segment's end distance of that end
+#: is taken to reach it, and one starting there is dropped: a segment ending on a surface lies on one
+#: side of its plane, but float32 (and shadow_volumes.PLANE_INSET) move the plane's crossing near the
+#: end by ~1e-7 |x| / sin(incidence): a ray meeting a rectangle's dark side at 2e-3 rad kept a lit
+#: sliver 1.2e-5 of its length long
+END_SNAP = 1e-4
 #: default number of stratified visibility points per segment (N) and of bisection steps per change
 DEFAULT_SAMPLES = 8
 DEFAULT_REFINE = 10
@@ -66,32 +79,61 @@ DEFAULT_REFINE = 10
 @dataclass
 class Occluders:
     """The shapes that can shadow the fog, in a scene of their own (any-hit queries never stop at a
-    null-BSDF boundary), and their bounding box. ``scene`` is None when there are none."""
+    null-BSDF boundary; ``scene`` is None when there are none), split into the convex ones whose
+    shadow intervals are found in closed form (``convex``, :mod:`shadow_volumes`) and the rest, found
+    by sampled visibility on a scene of their own (``sampled``, with its bounding box; None when every
+    occluder is convex)."""
     scene: object = None
     bbox_min: tuple = (0.0, 0.0, 0.0)
     bbox_max: tuple = (0.0, 0.0, 0.0)
     names: list = field(default_factory=list)
+    convex: list = field(default_factory=list)
+    sampled: object = None
 
     @staticmethod
-    def of(scene) -> "Occluders":
+    def of(scene, exact: bool = True) -> "Occluders":
+        """``exact``: convex shapes in closed form (at most ``shadow_volumes.MAX_EXACT``); false: every
+        occluder by sampled visibility."""
         shapes = [s for s in scene.shapes()
                   if s.bsdf() is None or not mi.has_flag(s.bsdf().flags(), mi.BSDFFlags.Null)]
         if not shapes:
             return Occluders()
-        box = mi.ScalarBoundingBox3f()
+        convex, rest = [], []
         for s in shapes:
+            pieces = shadow_volumes.convex_of(s) if exact else None
+            if pieces and len(convex) + len(pieces) <= shadow_volumes.MAX_EXACT:
+                convex += pieces
+            else:
+                rest.append(s)
+        box = mi.ScalarBoundingBox3f()
+        for s in rest:
             box.expand(s.bbox())
-        sub = mi.load_dict({"type": "scene", **{f"occluder_{i}": s for i, s in enumerate(shapes)}})
-        return Occluders(sub, tuple(box.min), tuple(box.max), [s.id() for s in shapes])
+        return Occluders(_scene_of(shapes), tuple(box.min), tuple(box.max), [s.id() for s in shapes],
+                         convex, _scene_of(rest) if rest else None)
 
     @property
     def any(self) -> bool:
         return self.scene is not None
 
+    def refreshed(self) -> "Occluders":
+        """The same occluders with the convex ones' geometry read again (``params.update()`` may
+        have moved them); itself when nothing moved."""
+        shapes = list(dict.fromkeys(c.shape for c in self.convex))   # each Mitsuba shape once, in order
+        now = []
+        for s in shapes:
+            pieces = shadow_volumes.convex_of(s)
+            if pieces is None:
+                raise SceneError(f"airlight: occluder '{s.id()}' is no longer convex after a parameter "
+                                 f"update (its shadows were found in closed form); load the scene again")
+            now += pieces
+        if now == self.convex:
+            return self
+        return Occluders(self.scene, self.bbox_min, self.bbox_max, self.names, now, self.sampled)
+
     def may_shadow(self, p, a, b):
-        """Per ray: whether the occluders' bounding box overlaps the bounding box of the triangle
-        (light ``p``, segment ends ``a``, ``b``): false means no occluder can lie between the light
-        and any point of the segment (conservative: true does not mean shadowed)."""
+        """Per ray: whether the sampled occluders' bounding box overlaps the bounding box of the
+        triangle (light ``p``, segment ends ``a``, ``b``): false means none of them can lie between the
+        light and any point of the segment (conservative: true does not mean shadowed)."""
         lo = dr.minimum(dr.minimum(p, a), b)
         hi = dr.maximum(dr.maximum(p, a), b)
         ok = mi.Bool(True)
@@ -99,16 +141,21 @@ class Occluders:
             ok &= (lo[i] <= self.bbox_max[i]) & (hi[i] >= self.bbox_min[i])
         return ok
 
-    def visible(self, x, p, active=True):
-        """Per lane: the light at ``p`` is seen from ``x`` (no occluder on the segment between).
-        The query runs from the light toward ``x``: the light is near the occluders, while ``x``
-        may be 1e4 distances away (the far end of an infinite segment), where float32 ray-shape
-        intersections lose their accuracy (a sphere seen from 2e4 away reported false hits)."""
+    def visible(self, x, p, active=True, scene=None):
+        """Per lane: the light at ``p`` is seen from ``x`` (no occluder of ``scene``, by default all
+        of them, on the segment between). The query runs from the light toward ``x``: the light is
+        near the occluders, while ``x`` may be 1e4 distances away (the far end of an infinite
+        segment), where float32 ray-shape intersections lose their accuracy (a sphere seen from 2e4
+        away reported false hits)."""
         to = x - p
         dist = dr.norm(to)
         ray = mi.Ray3f(p, to / dr.maximum(dist, 1e-30))
         ray.maxt = dist * (1.0 - SHADOW_INSET)
-        return ~self.scene.ray_test(ray, mi.Bool(active) & (dist > 0))
+        return ~(scene or self.scene).ray_test(ray, mi.Bool(active) & (dist > 0))
+
+
+def _scene_of(shapes):
+    return mi.load_dict({"type": "scene", **{f"occluder_{i}": s for i, s in enumerate(shapes)}})
 
 
 @dataclass
@@ -206,14 +253,77 @@ def _store(t_in, t_out, lit, closes, slot, start, end):
 def lit_intervals(occ: Occluders, o, d, t_a, t_b, p, xi, samples: int = DEFAULT_SAMPLES,
                   refine: int = DEFAULT_REFINE, active=True) -> LitIntervals:
     """The lit intervals of the segment [t_a, t_b] of the rays (o, d) for a light at ``p`` (see the
-    module docstring). ``xi``: one jitter in [0, 1) per ray. Without occluders: the segment itself."""
+    module docstring): those of the sampled occluders (:func:`_sampled`) less the closed-form shadows
+    of the convex ones (:func:`_gaps`). ``xi``: one jitter in [0, 1) per ray. Without occluders: the
+    segment itself."""
     active = mi.Bool(active)
     # the ends keep their precision (a spot's cone interval comes in double, see core.light) in the
     # intervals returned; visibility itself is found in the rays' Float type
     T = type(t_a) if dr.is_array_v(t_a) else mi.Float
     t_a, t_b = T(t_a), T(t_b)
-    if not occ.any:
-        return LitIntervals([t_a], [t_b], [active & (t_b > t_a)], mi.UInt32(0))
+    if occ.sampled is not None:
+        iv = _sampled(Occluders(occ.sampled, occ.bbox_min, occ.bbox_max), o, d, t_a, t_b, p, xi,
+                      samples, refine, active)
+    else:
+        iv = LitIntervals([t_a], [t_b], [active & (t_b > t_a)], mi.UInt32(0))
+    if not occ.convex:
+        return iv
+    shadows = _closed_form(occ.convex, o, d, p, t_a, t_b)
+    g_in, g_out, g_ok = _gaps([T(lo) for lo, _ in shadows], [T(hi) for _, hi in shadows], t_a, t_b)
+    t_in, t_out, lit = [], [], []
+    for a, b, ok in zip(iv.t_in, iv.t_out, iv.lit):
+        for ga, gb, gok in zip(g_in, g_out, g_ok):
+            lo, hi = dr.maximum(a, ga), dr.minimum(b, gb)
+            t_in.append(lo)
+            t_out.append(hi)
+            lit.append(ok & gok & (hi > lo))
+    cuts = sum((dr.select((lo > t_a) & (lo < hi), 1, 0) + dr.select((hi < t_b) & (lo < hi), 1, 0)
+                for lo, hi in shadows), mi.UInt32(0))
+    return LitIntervals(t_in, t_out, lit, iv.transitions + cuts)
+
+
+def _closed_form(convex, o, d, p, t_a, t_b):
+    """The shadow interval of each convex occluder; what depends on the light alone is evaluated
+    first, once, where the light is one position for the batch (width 1): the per-ray kernel then
+    only clips (measured: 9.3k -> ... ops per ray on shafts_window)."""
+    setups = [c.setup(p) for c in convex]
+    if dr.width(p) == 1:
+        dr.eval(setups)
+    return [c.interval(s, o, d, t_a, t_b) for c, s in zip(convex, setups)]
+
+
+def _gaps(lo, hi, t_a, t_b):
+    """The lit gaps of [t_a, t_b] between shadow intervals ``[lo[k], hi[k]]`` (any order, overlapping
+    or empty; ends within END_SNAP of t_b moved to it), as K + 1 disjoint slots without sorting: a gap starts at t_a or at a shadow's end that
+    no other shadow covers (of shadows ending at the same point, the first one's end) and ends at
+    the nearest shadow start after it, or t_b. K^2 comparisons per ray."""
+    K = len(lo)
+    snap = dr.select(dr.isfinite(t_b), t_b - dr.minimum(END_SNAP * dr.abs(t_b), 0.5 * (t_b - t_a)), dr.inf)
+    lo = [dr.select(x >= snap, t_b, dr.maximum(x, t_a)) for x in lo]
+    hi = [dr.select(x >= snap, t_b, dr.minimum(x, t_b)) for x in hi]
+    valid = [h > l for l, h in zip(lo, hi)]
+    starts = [t_a] + hi
+    g_in, g_out, g_ok = [], [], []
+    for k, s in enumerate(starts):
+        covered = mi.Bool(False)
+        end = type(t_b)(t_b)
+        for j in range(K):
+            if j == k - 1:
+                continue
+            covered |= valid[j] & (lo[j] <= s) & ((s < hi[j]) | ((s == hi[j]) & (j < k - 1)))
+            end = dr.select(valid[j] & (lo[j] >= s), dr.minimum(end, lo[j]), end)
+        scale = dr.abs(dr.select(dr.isfinite(end), end, s))
+        ok = ~covered & (end - s > GAP_TOL * scale) & (valid[k - 1] if k > 0 else True)
+        g_in.append(s)
+        g_out.append(end)
+        g_ok.append(ok)
+    return g_in, g_out, g_ok
+
+
+def _sampled(occ: Occluders, o, d, t_a, t_b, p, xi, samples, refine, active) -> LitIntervals:
+    """The lit intervals found by sampled visibility on the occluders of ``occ.scene`` (steps 1-3 of
+    the module docstring)."""
+    T = type(t_a)
     seg_a, seg_b = t_a, t_b
     t_a, t_b = mi.Float(t_a), mi.Float(t_b)
     geo = Geometry.of(o, d, p)

@@ -530,13 +530,13 @@ def _put(params, key, value, grad=False):
     params.update()
 
 
-def _shadowed_scene():
+def _shadowed_scene(integrator=None):
     """Camera in fog, a point light, a sphere shadowing part of the fog and of a floor; stratum
     centres without jitter (1 spp): every render sees the same rays and the same visibility jitter
     (xi = 1/2), so finite differences compare like with like."""
     cam = camera(res=RES)
     cam["sampler"] = {"type": "stratified", "sample_count": 1, "jitter": False}
-    return mi.load_dict({"type": "scene", "fog": fog(0.3), "sensor": cam, "integrator": {"type": "airlight"},
+    return mi.load_dict({"type": "scene", "fog": fog(0.3), "sensor": cam, "integrator": integrator or {"type": "airlight"},
                          "lamp": {"type": "point", "position": [0.4, 0.2, 0.0], "intensity": 3.0},
                          "occluder": ball([0.2, 0.0, -0.3], 0.2),
                          "floor": {"type": "rectangle", "to_world": T().translate([0, -1, 0]).rotate([1, 0, 0], -90).scale(6),
@@ -601,37 +601,56 @@ def test_gradients_with_shadows_match_finite_differences(which):
     assert within >= 0.99 and err_all.max() < 3e-3
 
 
-def test_light_position_gradient_with_shadows_is_finite():
-    """The light-position derivative of a shadowed render is NOT the full derivative: the lit
-    intervals are detached (common.lit_pieces), so the motion of the shadow boundaries with the light
-    (the interval ends) is not included, only the integrand's dependence on the light position. That
-    is stated here, not checked against finite differences; what is checked: forward mode along each
-    axis and reverse mode give finite gradients, and the forward ones are not all zero."""
-    scene = _shadowed_scene()
+@pytest.mark.parametrize("method", list(METHODS))
+def test_light_position_gradient_with_shadows(method):
+    """d image / d light position (each axis, forward mode; reverse mode contracted with random
+    weights W) on a shadowed scene (a sphere and a floor: both convex).
+
+    * exact (closed-form shadows): the lit intervals are differentiable in the light's position, so
+      the derivative includes the motion of the shadow edges and agrees with Richardson-extrapolated
+      central differences (steps 1e-3, 2e-3): the W-weighted sum to 1e-3 relative and every pixel to
+      2e-3 of the largest (measured: 4e-5 and 2.3e-4);
+    * sampled visibility: the intervals are detached, the edge motion is missing (stated in the
+      docstrings): the derivative is finite but off by more than 1 % of the largest pixel derivative
+      on some axis (measured: 0.6 %, 3.7 %, 3.1 %), which shows what the exact method adds."""
+    scene = _shadowed_scene(METHODS[method])
     params = mi.traverse(scene)
     key = "lamp.position"
     base = np.asarray(params[key], dtype=float).ravel()
     W = np.random.default_rng(5).uniform(0, 1, (RES, RES, 3)).astype(np.float32)
+    fwd, fd = [], []
     try:
         _put(params, key, base, grad=True)
         img = mi.render(scene, params, spp=1)
         assert np.all(np.isfinite(np.asarray(img)))
         dr.backward(dr.sum(img * mi.TensorXf(W), axis=None))
         rev = np.asarray(dr.grad(params[key]), dtype=np.float64).ravel()
-        fwd = []
         for c in range(3):
             _put(params, key, base, grad=True)
             dr.set_grad(params[key], _opaque(type(params[key]), np.eye(3)[c]))
             img = mi.render(scene, params, spp=1)
             dr.forward_to(img)
             fwd.append(np.asarray(dr.grad(img), dtype=np.float64))
+            dr.disable_grad(params[key])
+            diff = {}
+            for h in (1e-3, 2e-3):
+                _put(params, key, base + h * np.eye(3)[c])
+                up = np.asarray(mi.render(scene, spp=1), dtype=np.float64)
+                _put(params, key, base - h * np.eye(3)[c])
+                diff[h] = (up - np.asarray(mi.render(scene, spp=1), dtype=np.float64)) / (2 * h)
+            fd.append((4 * diff[1e-3] - diff[2e-3]) / 3)
     finally:
         dr.disable_grad(params[key])
         _put(params, key, base)
     assert np.all(np.isfinite(rev)), rev
-    for c, g in enumerate(fwd):
-        assert np.all(np.isfinite(g)), c
-        assert np.abs(g).max() > 0, c
-    # reverse == forward (the same, partial, derivative), contracted with W
     dots = np.array([float(np.sum(g * W)) for g in fwd])
     assert np.allclose(rev, dots, rtol=1e-4, atol=1e-4 * np.abs(dots).max()), (rev, dots)
+    pixel = [float(np.abs(g - f).max() / np.abs(f).max()) for g, f in zip(fwd, fd)]
+    weighted = [abs(float(np.sum(W * (g - f)))) / float(np.sum(W * np.abs(f))) for g, f in zip(fwd, fd)]
+    print(method, "light position: worst pixel error / largest", pixel, "weighted sum rel. error", weighted)
+    for g in fwd:
+        assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
+    if method == "exact":
+        assert max(weighted) <= 1e-3 and max(pixel) <= 2e-3
+    else:
+        assert max(pixel) > 1e-2

@@ -68,10 +68,18 @@ class AirlightIntegrator(AnalyticBase):
          without shapes that can shadow (null-BSDF boundaries never do) trace no visibility work.
          (Default: |true|)
 
+     * - shadow_exact
+       - |bool|
+       - Shadows of convex occluders in closed form, exact to float32 with no visibility query: closed
+         convex meshes (boxes, also those Mitsuba merges into one mesh), convex planar meshes
+         (rectangles) and spheres, up to 16 per scene (``mitsuba_airlight.model.shadow_volumes``).
+         Other shapes (disks, cylinders, non-convex meshes), and all shapes when false, are found by
+         sampled visibility (``shadow_samples``, ``shadow_refine``). (Default: |true|)
+
      * - shadow_samples
        - |int|
-       - Visibility points N per segment and light, stratified in the equiangular angle and jittered
-         per sample: a shadow wider than the spacing (the angle an occluder subtends *at the light*,
+       - Sampled visibility: points N per segment and light, stratified in the equiangular angle and
+         jittered per sample: a shadow wider than the spacing (the angle an occluder subtends *at the light*,
          against :math:`\pi/N` for an unbounded ray) is exact to the refinement tolerance; a thinner
          one is estimated without bias over the jitter. (Default: 8)
 

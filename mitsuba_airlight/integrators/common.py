@@ -82,17 +82,18 @@ class AnalyticBase(mi.SamplingIntegrator):
     def lit_pieces(self, lm, o, d, t_in, t_out, mask, sampler):
         """The parts of [t_in, t_out] (the light's cone interval) that light ``lm`` reaches past the
         scene's occluders, as ``[(mask, t_in, t_out), ...]`` over the whole batch: one piece without
-        occluders; else the lit intervals of :func:`shadows.lit_intervals` (jittered by one sampler
-        dimension; detached: their ends move with the light's pose, a derivative not included)."""
+        occluders; else the lit intervals of :func:`shadows.lit_intervals`: closed form for convex
+        occluders, differentiable in the light's pose (the moving shadow edges are part of the
+        derivative); sampled visibility, jittered by one sampler dimension, for the rest (detached:
+        the motion of those edges is not differentiated)."""
         if not self.shadowed():
             return [(mask, t_in, t_out)]
         F = type(o.x)
-        xi = sampler.next_1d(mask) if sampler is not None else F(0.5)
-        with dr.suspend_grad():
-            iv = shadows.lit_intervals(self._occluders, dr.detach(o), dr.detach(d), t_in, t_out,
-                                       dr.detach(lm.position()), xi,
-                                       self.shadow_samples, self.shadow_refine, mask)
-            dr.eval(iv.t_in, iv.t_out, iv.lit)
+        sampled = self._occluders.sampled is not None
+        xi = sampler.next_1d(mask) if sampler is not None and sampled else F(0.5)
+        iv = shadows.lit_intervals(self._occluders, dr.detach(o), dr.detach(d), t_in, t_out,
+                                   lm.position(), xi, self.shadow_samples, self.shadow_refine, mask)
+        dr.eval(iv.t_in, iv.t_out, iv.lit)
         return [(mask & lit, a, b) for a, b, lit in zip(iv.t_in, iv.t_out, iv.lit)]
 
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):

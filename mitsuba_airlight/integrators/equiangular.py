@@ -119,8 +119,8 @@ class EquiangularIntegrator(AnalyticBase):
          query per distance sample and light (``scene.ray_test`` from the light toward the point, on
          a scene of the occluders alone: null-BSDF boundaries never shadow), the Monte Carlo
          counterpart of real-time engines' shadow-mapped ray marching. Scenes without shapes that
-         can shadow trace no query (the kernel is the unshadowed one). ``shadow_samples`` and
-         ``shadow_refine`` are ``airlight``'s and unused here. (Default: |true|)
+         can shadow trace no query (the kernel is the unshadowed one). ``shadow_exact``,
+         ``shadow_samples`` and ``shadow_refine`` are ``airlight``'s and unused here. (Default: |true|)
 
      * - hide_emitters
        - |bool|

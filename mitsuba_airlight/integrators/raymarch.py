@@ -55,8 +55,8 @@ class RaymarchIntegrator(AnalyticBase):
          query per node (step midpoint or Gauss node) and light (``scene.ray_test`` from the light
          toward the point, on a scene of the occluders alone: null-BSDF boundaries never shadow),
          the shadow-mapped ray marching of real-time engines. Scenes without shapes that can shadow
-         trace no query (the kernel is the unshadowed one). ``shadow_samples`` and ``shadow_refine``
-         are ``airlight``'s and unused here. (Default: |true|)
+         trace no query (the kernel is the unshadowed one). ``shadow_exact``, ``shadow_samples``
+         and ``shadow_refine`` are ``airlight``'s and unused here. (Default: |true|)
 
      * - hide_emitters
        - |bool|

@@ -174,7 +174,8 @@ def _sphere_shadow(sphere, setup, o, d, t_a, t_b):
     B = wu * du - cos2 * dr.dot(w0, d)
     Cq = dr.square(wu) - cos2 * dr.dot(w0, w0)
     disc = dr.square(B) - A * Cq
-    sq = dr.sqrt(dr.maximum(disc, 0.0))
+    real = disc > 0
+    sq = dr.select(real, dr.sqrt(dr.select(real, disc, 1.0)), 0.0)   # (no infinite derivative at 0)
     # roots without cancellation: q = -(B + sign(B) sq), t = q / A and C / q
     q = -(B + dr.copysign(sq, B))
     r1 = q / dr.select(A == 0, 1.0, A)

@@ -4,9 +4,14 @@ the baselines query visibility per node instead, ``AnalyticBase.unless_shadowed`
 
 Along :math:`x(t) = o + t d` on :math:`[t_a, t_b]` with a light at :math:`p`, the lit set is
 :math:`\{t : \text{the segment } x(t) \to p \text{ crosses no occluder}\}`; the dual formulation
-integrates it exactly piece by piece, so what has to be found is where visibility changes.
+integrates it exactly piece by piece, so what has to be found is where visibility changes. Two ways:
 
-Method, in the equiangular angle :math:`\theta = \arctan((t - t_h)/h)` (:math:`t_h`, :math:`h`: the
+* **Closed form** for convex occluders (closed convex meshes, convex planar meshes, spheres:
+  :mod:`shadow_volumes`): each one's shadow meets the ray in one interval, found exactly (to float32)
+  without a visibility query; the lit set is the segment less their union (:func:`_gaps`).
+* **Sampled visibility** for every other occluder (all of them with ``exact=False``), below.
+
+Sampled visibility, in the equiangular angle :math:`\theta = \arctan((t - t_h)/h)` (:math:`t_h`, :math:`h`: the
 light's closest approach, :mod:`mitsuba_airlight.core.geometry`), where the integrand's weight
 :math:`dt/r^2 = d\theta/h` is uniform:
 
@@ -34,9 +39,10 @@ visibility within one gap cancel unseen, and consecutive thin features (a comb) 
 (biased toward the lit side by their detection probability).
 
 Model only what the scene needs: :meth:`Occluders.of` finds the shapes that can cast a shadow (a
-non-null BSDF; null-BSDF medium boundaries never shadow); a scene without any does no visibility work
-at all (one interval: the segment), and per ray the work is masked off where the triangle spanned by
-the light and the segment misses the occluders' bounding box (:meth:`Occluders.may_shadow`).
+non-null BSDF; null-BSDF medium boundaries never shadow) and splits them between the two ways; a scene
+without any does no visibility work at all (one interval: the segment), one with convex occluders only
+traces no query, and per ray the sampled queries are masked off where the triangle spanned by the
+light and the segment misses the sampled occluders' bounding box (:meth:`Occluders.may_shadow`).
 """
 from __future__ import annotations
 
@@ -255,15 +261,17 @@ def lit_intervals(occ: Occluders, o, d, t_a, t_b, p, xi, samples: int = DEFAULT_
     """The lit intervals of the segment [t_a, t_b] of the rays (o, d) for a light at ``p`` (see the
     module docstring): those of the sampled occluders (:func:`_sampled`) less the closed-form shadows
     of the convex ones (:func:`_gaps`). ``xi``: one jitter in [0, 1) per ray. Without occluders: the
-    segment itself."""
+    segment itself. The closed-form ends are differentiable in ``p``, ``t_a``, ``t_b``; the sampled
+    ones are detached."""
     active = mi.Bool(active)
     # the ends keep their precision (a spot's cone interval comes in double, see core.light) in the
     # intervals returned; visibility itself is found in the rays' Float type
     T = type(t_a) if dr.is_array_v(t_a) else mi.Float
     t_a, t_b = T(t_a), T(t_b)
     if occ.sampled is not None:
-        iv = _sampled(Occluders(occ.sampled, occ.bbox_min, occ.bbox_max), o, d, t_a, t_b, p, xi,
-                      samples, refine, active)
+        with dr.suspend_grad():     # a step function of the pose: detached
+            iv = _sampled(Occluders(occ.sampled, occ.bbox_min, occ.bbox_max), o, d, t_a, t_b, dr.detach(p),
+                          xi, samples, refine, active)
     else:
         iv = LitIntervals([t_a], [t_b], [active & (t_b > t_a)], mi.UInt32(0))
     if not occ.convex:
@@ -285,7 +293,7 @@ def lit_intervals(occ: Occluders, o, d, t_a, t_b, p, xi, samples: int = DEFAULT_
 def _closed_form(convex, o, d, p, t_a, t_b):
     """The shadow interval of each convex occluder; what depends on the light alone is evaluated
     first, once, where the light is one position for the batch (width 1): the per-ray kernel then
-    only clips (measured: 9.3k -> ... ops per ray on shafts_window)."""
+    only clips (shafts_window: 9.3k -> 6.5k operations per ray)."""
     setups = [c.setup(p) for c in convex]
     if dr.width(p) == 1:
         dr.eval(setups)

@@ -1,4 +1,5 @@
-"""Volumetric shadows: airlight's error against an exact float64 truth, by visibility points N and spp.
+"""Volumetric shadows: airlight's error against an exact float64 truth, by visibility points N and spp
+(sampled visibility, ``shadow_exact`` false) and for the closed form (the default for this sphere).
 
 The scene (built here): fog, a point lamp (isotropic, or HG g = 0.6 with --g), a black sphere below it
 casting a shadow shaft onto a black floor, the camera in the fog looking across the shaft. Only the
@@ -132,14 +133,16 @@ def main(argv=None) -> int:
     spps = [int(x) for x in args.spp.split(",")]
     print("| N (spacing pi/N) | " + " | ".join(f"{s} spp" for s in spps) + " |")
     print("|---|" + "---|" * len(spps))
-    for n in samples:
-        integ = mi.load_dict({"type": "airlight", "shadow_samples": n})
+    rows = [(f"{n} ({math.pi / n:.2f} rad)", {"shadow_exact": False, "shadow_samples": n}) for n in samples]
+    rows.append(("closed form (shadow_exact, default)", {}))
+    for label, props in rows:
+        integ = mi.load_dict({"type": "airlight", **props})
         cells = []
         for s in spps:
             img = batch.render(integ, spp=s, seed=1)[..., 0]
             rel = (img - ref)[lit] / ref[lit]
             cells.append(f"{math.sqrt(np.mean(rel ** 2)):.1e} (max {np.abs(rel).max():.0e})")
-        print(f"| {n} ({math.pi / n:.2f} rad) | " + " | ".join(cells) + " |")
+        print(f"| {label} | " + " | ".join(cells) + " |")
     off = mi.load_dict({"type": "airlight", "shadows": False})
     img = batch.render(off, spp=1)[..., 0]
     rel = (img - ref)[lit] / ref[lit]

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# One-time (idempotent) set-up: a virtual environment in .venv with the package and its test extra,
+# One-time (idempotent) set-up: a virtual environment in .venv with the package, its test extra and
+# its cluster extra (Ray, for `airlight dataset --ray` and its tests),
 # and a libLLVM that Dr.Jit 1.5 can use (>= 18; 14/15 abort inside Mitsuba's own kernels on AVX-512).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,9 +11,9 @@ if [ ! -x .venv/bin/python ]; then
     "$PY" -m venv .venv
 fi
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-    echo "[setup] installing mitsuba-airlight and its test extra into .venv"
+    echo "[setup] installing mitsuba-airlight and its test and cluster extras into .venv"
     .venv/bin/python -m pip install -q --upgrade pip >/dev/null
-    .venv/bin/python -m pip install -q -e '.[test]'
+    .venv/bin/python -m pip install -q -e '.[test,cluster]'
     touch "$stamp"
 fi
 # Which libLLVM does Dr.Jit load? (Imported without a variant, so nothing is compiled yet.)

@@ -68,7 +68,7 @@ def test_help_console_script():
 
 
 SCENE_COMMANDS = {"render": ["s.xml"], "compare": ["s.xml"], "animate": ["s.xml", "--frames", "2"],
-                  "fit": ["t.exr", "s.xml"]}
+                  "fit": ["t.exr", "s.xml"], "dataset": ["s.xml", "--count", "2", "--vary", "g=0:0.5"]}
 
 
 def test_shared_options_are_declared_once(monkeypatch):

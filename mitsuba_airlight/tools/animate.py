@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from mitsuba_airlight.tools import options
+from mitsuba_airlight.tools.progress import bar as progress_bar, printer
 
 #: the default rotation axis direction (scene "up" of the lighthouse scene: +y)
 DEFAULT_AXIS = (0.0, 1.0, 0.0)
@@ -133,9 +134,10 @@ def frame_paths(out_dir, frames: int) -> list:
 
 def animate(scene_path, frames: int, out_dir=None, spp=None, res=None, force: bool = False,
             integrator=None, seed: int = 0, exposure=None, axis=DEFAULT_AXIS, params=None,
-            write: bool = True, log=print) -> AnimationResult:
+            write: bool = True, log=print, progress: bool = True) -> AnimationResult:
     """Render ``frames`` frames of ``scene_path`` with its spot lights turning (see the module
-    docstring). Returns an :class:`AnimationResult` (per-frame time, kernels compiled, RSS)."""
+    docstring). Returns an :class:`AnimationResult` (per-frame time, kernels compiled, RSS).
+    ``progress``: a bar over the frames (on a terminal only; ``log`` lines are printed above it)."""
     import drjit as dr
     import mitsuba as mi
     from mitsuba_airlight.tools import io
@@ -168,6 +170,8 @@ def animate(scene_path, frames: int, out_dir=None, spp=None, res=None, force: bo
     flag = dr.JitFlag.KernelHistory
     had_flag = dr.flag(flag)
     dr.set_flag(flag, True)
+    bar = progress_bar(frames, "animate", progress, unit="frame")
+    log = printer(log)
     try:
         dr.kernel_history()  # drop what came before
         for i in range(frames):
@@ -197,7 +201,9 @@ def animate(scene_path, frames: int, out_dir=None, spp=None, res=None, force: bo
             if log:
                 log(f"frame {i + 1}/{frames}: {angle:7.2f} deg  {dt * 1e3:8.1f} ms  kernels {n_k:3d} "
                     f"(compiled {n_c})  RSS {st.rss_mb:7.1f} MiB")
+            bar.update(1)
     finally:
+        bar.close()
         dr.kernel_history()
         dr.set_flag(flag, had_flag)
     s = result.summary()
@@ -233,7 +239,7 @@ def cmd_animate(args) -> int:
     log = (lambda *a, **k: None) if args.quiet else print
     animate(args.scene, args.frames, out_dir=args.output, spp=args.spp, res=args.res, force=args.force,
             integrator=options.integrator_from(args), seed=args.seed, exposure=options.exposure_from(args),
-            axis=_axis(args.axis), params=options.scene_params(args), log=log)
+            axis=_axis(args.axis), params=options.scene_params(args), log=log, progress=not args.quiet)
     return 0
 
 

@@ -1,8 +1,9 @@
 """The ``airlight`` command line (also ``python -m mitsuba_airlight``).
 
-One parser: ``render``, ``compare`` and ``info`` are declared here, ``animate``, ``bench`` and
-``fit`` by the ``add_parser(subparsers)`` of their own modules; the options they share come from
-:mod:`.options` (imports point one way: this module -> the tool modules -> :mod:`.options`).
+One parser: ``render``, ``compare`` and ``info`` are declared here, ``animate``, ``bench``,
+``dataset`` and ``fit`` by the ``add_parser(subparsers)`` of their own modules; the options they
+share come from :mod:`.options` (imports point one way: this module -> the tool modules ->
+:mod:`.options`).
 :func:`main` runs the chosen command and turns every user error into one ``airlight: error: ...``
 line with exit code 2 (130 on Ctrl-C); it adds the command-line hints (``--force``) that the
 library's messages leave out.
@@ -12,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from mitsuba_airlight.tools import animate, bench, fit, options
+from mitsuba_airlight.tools import animate, bench, dataset, fit, options
 from mitsuba_airlight.tools.options import INTEGRATOR_CHOICES, CliError  # noqa: F401  (part of this module's API)
 
 #: the hint added to "output ... already exists" for a command that has --force
@@ -63,7 +64,7 @@ def cmd_info(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="airlight", description=(
         "Analytic single scattering for Mitsuba 3: render scenes with the 'airlight' integrator, "
-        "compare with volpath, fit medium parameters, benchmark."))
+        "compare with volpath, fit medium parameters, render datasets, benchmark."))
     options.add_variant_option(p, default=options.DEFAULT_VARIANT)
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     s = sub.add_parser("info", help="print versions, the active variant and the libLLVM Dr.Jit loaded")
@@ -99,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_compare)
 
     # the other tools declare their commands next to their code, from the same option groups
-    for tool in (animate, bench, fit):
+    for tool in (animate, bench, dataset, fit):
         tool.add_parser(sub)
     return p
 

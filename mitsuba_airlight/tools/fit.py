@@ -58,7 +58,6 @@ target was rendered from SCENE), recorded as ``"truth_source": "scene"``.
 from __future__ import annotations
 
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,6 +66,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from mitsuba_airlight.tools import options
+from mitsuba_airlight.tools.progress import bar as progress_bar
 
 #: the short parameter names: (mi.traverse key suffix, transform)
 PARAMETERS = {
@@ -355,31 +355,6 @@ class FitResult:
         }
 
 
-class _Bar:
-    def __init__(self, total: int, enabled: bool):
-        self.total, self.enabled = total, enabled
-        self.tty = enabled and hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
-        self.last = 0.0
-
-    def update(self, i: int, loss: float, values: dict, elapsed: float, force: bool = False) -> None:
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if not force and not self.tty and now - self.last < 5.0:
-            return  # a log file gets a line every 5 s, not one per iteration
-        self.last = now
-        n = int(round(30 * i / max(self.total, 1)))
-        vals = " ".join(f"{k} {_fmt(v)}" for k, v in values.items())
-        line = f"fit [{'#' * n}{'.' * (30 - n)}] {i}/{self.total} loss {loss:.3e} {vals} {elapsed:6.1f} s"
-        sys.stderr.write(("\r" + line + "\033[K") if self.tty else line + "\n")
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.enabled and self.tty:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
-
-
 def _fmt(v) -> str:
     v = list(np.atleast_1d(v))
     if len(v) == 1 or all(x == v[0] for x in v):
@@ -517,7 +492,7 @@ def fit(scene, target, names: Sequence[str], iters: int = DEFAULT_ITERS, lr: flo
         for p in fps:
             opt[p.name] = _to_mi(p.latent_type(), latents[p.name])
 
-    bar = _Bar(iters, progress)
+    bar = progress_bar(iters, "fit", progress)
     t0 = time.perf_counter()
     try:
         for i in range(iters):
@@ -535,7 +510,9 @@ def fit(scene, target, names: Sequence[str], iters: int = DEFAULT_ITERS, lr: flo
             res.history.append(values)
             res.times.append(el)
             res.iters = i + 1
-            bar.update(i + 1, lval, values, el, force=(i + 1 == iters))
+            bar.set_postfix_str(f"loss {lval:.3e} " + " ".join(f"{k} {_fmt(v)}" for k, v in values.items()),
+                                refresh=False)
+            bar.update(1)
             if callback is not None:
                 callback(i, lval, values)
     finally:

@@ -1,11 +1,11 @@
 """The options the ``airlight`` subcommands share, and their conversion to library arguments.
 
 Every subcommand's parser is built from these functions: ``render``, ``compare`` and ``info`` in
-:func:`mitsuba_airlight.tools.cli.build_parser`, ``animate``, ``bench`` and ``fit`` in the
-``add_parser(subparsers)`` of their own modules. An option such as ``-D`` is declared here once.
+:func:`mitsuba_airlight.tools.cli.build_parser`, ``animate``, ``bench``, ``dataset`` and ``fit`` in
+the ``add_parser(subparsers)`` of their own modules. An option such as ``-D`` is declared here once.
 
 Imports point one way: :mod:`.cli` imports the tool modules (:mod:`.animate`, :mod:`.bench`,
-:mod:`.fit`) and this one; the tool modules import this one; this one imports no other module of
+:mod:`.dataset`, :mod:`.fit`) and this one; the tool modules import this one; this one imports no other module of
 the package at import time.
 """
 from __future__ import annotations

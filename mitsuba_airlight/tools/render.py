@@ -30,6 +30,7 @@ from typing import Mapping
 import numpy as np
 
 from mitsuba_airlight.errors import SceneError, scene_error_in  # noqa: F401  (SceneError: part of this module's API)
+from mitsuba_airlight.tools.progress import bar as progress_bar
 
 MAX_RESOLUTION = 16384
 #: samples (pixels × spp) per pass when the number of passes is automatic (≈ 0.3 s of volpath here)
@@ -433,33 +434,6 @@ def load_scene(path, integrator=None, spp=None, res=None, params: Mapping | None
 # ---------------------------------------------------------------------------------------------
 # rendering
 # ---------------------------------------------------------------------------------------------
-class _Progress:
-    """A minimal text progress bar on stderr (redrawn in place on a terminal; one final line otherwise)."""
-
-    def __init__(self, total: int | None, label: str, enabled: bool = True):
-        self.total, self.label, self.enabled = total, label, enabled
-        self.tty = enabled and hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
-        self.t0 = time.perf_counter()
-
-    def update(self, done: int, frac: float | None = None) -> None:
-        if not self.tty:
-            return
-        frac = frac if frac is not None else (done / self.total if self.total else 0.0)
-        n = int(round(30 * min(max(frac, 0.0), 1.0)))
-        el = time.perf_counter() - self.t0
-        tot = f"/{self.total}" if self.total else ""
-        sys.stderr.write(f"\r{self.label} [{'#' * n}{'.' * (30 - n)}] {done}{tot} passes {el:6.1f} s")
-        sys.stderr.flush()
-
-    def close(self, done: int, spp: int) -> None:
-        if not self.enabled:
-            return
-        el = time.perf_counter() - self.t0
-        line = f"{self.label}: {done} passes, {spp} spp, {el:.2f} s"
-        sys.stderr.write(f"\r{line}{' ' * 30}\n" if self.tty else line + "\n")
-        sys.stderr.flush()
-
-
 @dataclass
 class RenderResult:
     image: np.ndarray                 #: (H, W, C) float32 mean over passes
@@ -564,14 +538,14 @@ def render(scene, spp: int | None = None, seed: int = 0, passes: int | None = No
         n_target = max(n_min, math.ceil(est_spp * npix / max_samples_per_pass))
         spp_pp = _pow2_floor(max(1, est_spp // n_target))
         max_passes = None if spp is None else max(n_min, math.ceil(int(spp) / spp_pp))
-        bar = _Progress(None, label, progress)
+        bar = progress_bar(None, label, progress, unit="pass")
         imgs, times, t_start = _Welford(), [], time.perf_counter()
         while True:
             ts = time.perf_counter()
             imgs.append(render_image(scene, spp_pp, _pass_seed(seed, len(imgs))))
             times.append(time.perf_counter() - ts)
             el = time.perf_counter() - t_start
-            bar.update(len(imgs), el / seconds)
+            bar.update(1)
             if len(imgs) >= n_min and (el + float(np.median(times)) > seconds
                                        or (max_passes is not None and len(imgs) >= max_passes)):
                 break
@@ -586,17 +560,17 @@ def render(scene, spp: int | None = None, seed: int = 0, passes: int | None = No
             passes = next((c for c in range(passes, min(spp, 2 * passes) + 1) if spp % c == 0), passes)
         spp_pp = math.ceil(spp / passes)
         passes = math.ceil(spp / spp_pp)
-        bar = _Progress(passes, label, progress and passes > 1)
+        bar = progress_bar(passes, label, progress and passes > 1, unit="pass")
         imgs, times = _Welford(), []
         for k in range(passes):
             ts = time.perf_counter()
             imgs.append(render_image(scene, spp_pp, _pass_seed(seed, k)))
             times.append(time.perf_counter() - ts)
-            bar.update(k + 1)
+            bar.update(1)
     n = len(imgs)
     mean = imgs.mean.astype(np.float32)
     se = imgs.stderr().astype(np.float32) if n >= 4 else None
-    bar.close(n, n * spp_pp)
+    bar.close()
     return RenderResult(image=mean, stderr=se, wall_time_s=float(sum(times)), spp=n * spp_pp, passes=n,
                         spp_per_pass=spp_pp, seed=int(seed), pass_times_s=[float(t) for t in times],
                         warmup_s=warm)

@@ -98,10 +98,13 @@ def test_in_process_and_ray_give_the_same_dataset(tmp_path, capsys, ray_cluster)
     assert json.loads(hdr["dataset_params"]) == a[3]["params"] and hdr["seed"] == str(a[3]["seed"])
 
 
-def test_a_chunk_that_fails_once_is_retried(tmp_path, ray_cluster):
+@pytest.mark.parametrize("how", ["raise", "exit"])
+def test_a_chunk_that_fails_once_is_retried(tmp_path, ray_cluster, how):
+    """A task that raises, or whose worker process dies, is run again: nothing is lost."""
     marker = tmp_path / "failed-once"
     res = dataset.make_dataset(POINT, 6, [VARY], tmp_path / "d", res="16x16", spp=2, ray="local", chunk=2,
-                               progress=False, log=None, fail_once=str(marker))
+                               progress=False, log=None,
+                               fail_once=str(marker) if how == "raise" else f"exit:{marker}")
     assert marker.exists()  # the failure happened
     assert sorted(res.rendered) == list(range(6)) and not res.failed
     assert [r["index"] for r in manifest(tmp_path / "d")] == list(range(6))
@@ -125,7 +128,9 @@ def test_an_interrupted_run_resumes_without_rerendering(tmp_path, capsys):
         f.write('{"index": 4, "file": "images/0000')
     (d / dataset.image_file(5)).write_bytes(b"not an exr: written without its manifest line")
     (d / "images" / ".000004.exr.x1y2.exr.tmp").write_bytes(b"half")
-    out = run(capsys, d, 6, "--png")
+    rc, out, err = cli(capsys, "dataset", POINT, "--count", 6, "--vary", VARY, "--res", "16x16", "--spp", 2,
+                       "--png", "-o", d)
+    assert rc == 0 and "3 images rendered" in out and "3 already there" in out, (out, err)
     assert [r["index"] for r in manifest(d)] == list(range(6))
     for st, i in zip(first, range(3)):
         now = (d / dataset.image_file(i)).stat()
@@ -138,7 +143,6 @@ def test_an_interrupted_run_resumes_without_rerendering(tmp_path, capsys):
     run(capsys, tmp_path / "once")
     assert settled(manifest(tmp_path / "once")) == [{k: v for k, v in r.items() if k != "png"}
                                                      for r in settled(manifest(d))]
-    del out
 
 
 def test_other_settings_in_the_same_directory_are_refused(tmp_path, capsys):

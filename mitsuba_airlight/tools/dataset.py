@@ -357,7 +357,8 @@ def render_chunk(job: dict, indices):
 def _ray_chunk(job: dict, indices, fail_once=None):
     """The Ray task: set the variant and import this package in the worker, use the CPUs Ray gave
     the task as Dr.Jit threads, render the chunk. ``fail_once`` (tests): the path of a marker file;
-    the first attempt that finds it missing creates it and raises."""
+    the first attempt that finds it missing creates it and raises, or, for ``exit:PATH``, kills its
+    worker process (``os._exit``)."""
     import drjit as dr
     import mitsuba as mi
     import ray
@@ -369,11 +370,14 @@ def _ray_chunk(job: dict, indices, fail_once=None):
     if cpus > 0 and dr.thread_count() != cpus:
         dr.set_thread_count(cpus)
     if fail_once:
+        die = fail_once.startswith("exit:")
         try:
-            os.close(os.open(fail_once, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            os.close(os.open(fail_once[5:] if die else fail_once, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
         except FileExistsError:
             pass
         else:
+            if die:
+                os._exit(1)
             raise RuntimeError(f"injected failure of the chunk {list(indices)} (test)")
     return list(render_chunk(job, indices))
 

@@ -110,6 +110,17 @@ def test_a_chunk_that_fails_once_is_retried(tmp_path, ray_cluster, how):
     assert [r["index"] for r in manifest(tmp_path / "d")] == list(range(6))
 
 
+def test_a_chunk_that_keeps_failing_is_left_for_the_resume(tmp_path, ray_cluster):
+    d = tmp_path / "d"
+    with pytest.raises(dataset.DatasetError, match=r"1 image\(s\) failed \(3\); re-run"):
+        dataset.make_dataset(POINT, 6, [VARY], d, res="16x16", spp=2, ray="local", chunk=1, progress=False,
+                             log=None, fail_once="always:3")
+    assert [r["index"] for r in manifest(d)] == [0, 1, 2, 4, 5]
+    res = dataset.make_dataset(POINT, 6, [VARY], d, res="16x16", spp=2, progress=False, log=None)
+    assert res.rendered == [3] and res.skipped == 5
+    assert [r["index"] for r in manifest(d)] == list(range(6))
+
+
 def test_an_interrupted_run_resumes_without_rerendering(tmp_path, capsys):
     """Interrupted after 3 images (plus the debris of a kill: a torn manifest line, an image written
     without its line, a temporary file): the re-run renders the other 3 only."""

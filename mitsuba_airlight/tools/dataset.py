@@ -358,7 +358,7 @@ def _ray_chunk(job: dict, indices, fail_once=None):
     """The Ray task: set the variant and import this package in the worker, use the CPUs Ray gave
     the task as Dr.Jit threads, render the chunk. ``fail_once`` (tests): the path of a marker file;
     the first attempt that finds it missing creates it and raises, or, for ``exit:PATH``, kills its
-    worker process (``os._exit``)."""
+    worker process (``os._exit``); ``always:I``: every attempt of the chunk holding image I raises."""
     import drjit as dr
     import mitsuba as mi
     import ray
@@ -369,7 +369,10 @@ def _ray_chunk(job: dict, indices, fail_once=None):
     cpus = int(ray.get_runtime_context().get_assigned_resources().get("CPU", 0))
     if cpus > 0 and dr.thread_count() != cpus:
         dr.set_thread_count(cpus)
-    if fail_once:
+    if fail_once and fail_once.startswith("always:"):
+        if int(fail_once[7:]) in indices:
+            raise RuntimeError(f"injected failure of the chunk {list(indices)} (test)")
+    elif fail_once:
         die = fail_once.startswith("exit:")
         try:
             os.close(os.open(fail_once[5:] if die else fail_once, os.O_CREAT | os.O_EXCL | os.O_WRONLY))

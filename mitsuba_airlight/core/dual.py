@@ -227,11 +227,18 @@ def _segment(medium: Medium, light: LitLight, t_a, t_b) -> list:
     if spec.plan.exact:
         # a separate stage, not the general one with a constant f: 3.3x less kernel time (module doc)
         f0 = spec.angular(*geo.point_v(type(geo.h)(1.0))[2:])     # constant: any point serves
+        assert spec.transmit is None, "a light path leaving the medium makes f G vary: no exact plan"
         closed, kinks_v = _exact_isotropic(geo, ends, medium, f0), []
     else:
         kinks_v = _kinks_v(geo, light.kinks)
         closed = _anisotropic(geo, ends, medium, spec, kinks_v)
-    return _finalize(closed, geo, ends, medium, spec.angular, kinks_v)
+    return _finalize(closed, geo, ends, medium, spec.f, kinks_v)
+
+
+def _at(point):
+    """(wl, cos, x) of a :meth:`Geometry.point_v`-style (t, x, wl, cos): the arguments of ``spec.f``."""
+    t, x, wl, cos = point
+    return wl, cos, x
 
 
 def inscatter_isotropic(o, d, t_a, t_b, p, medium: Medium, intensity: Sequence):
@@ -395,19 +402,19 @@ def _lines(geo, hv: _Halves, f: Angular, peak_near, peak_far, line_min, H_min) -
     line ends at v_m = v_top (where e^{-H_min (v - v_f)} has fallen by e^{-X_RANGE}, or V_CAP v_f),
     not at v_b, and not beyond the bottom of a backward lobe's ladder."""
     v_l = dr.clip(peak_near[-1], hv.v_a, hv.v_n) if peak_near else hv.v_a
-    f_l = f(*geo.point_v(v_l)[2:])
-    f_n = f(*geo.point_v(hv.v_n)[2:])
-    f_f = f(*geo.point_v(hv.v_f)[2:])
+    f_l = f(*_at(geo.point_v(v_l)))
+    f_n = f(*_at(geo.point_v(hv.v_n)))
+    f_f = f(*_at(geo.point_v(hv.v_f)))
     fin = dr.isfinite(hv.v_b)
-    f_b_fin = f(*geo.point_v(dr.select(fin, hv.v_b, 1.0))[2:])
-    f_b_inf = f(*geo.point_far_end()[2:])
+    f_b_fin = f(*_at(geo.point_v(dr.select(fin, hv.v_b, 1.0))))
+    f_b_inf = f(*_at(geo.point_far_end()))
     f_b = [dr.select(fin, x, y) for x, y in zip(f_b_fin, f_b_inf)]
     r0, r1 = _chord(v_l, f_l, hv.v_n, f_n, line_min)
     v_top = dr.minimum(dr.minimum(hv.v_b, hv.v_f + X_RANGE / H_min), V_CAP * hv.v_f)
     w_T = -1.0 / v_top
     v_m = dr.clip(peak_far[-1], hv.v_f, v_top) if peak_far else v_top
     w_m = -1.0 / v_m
-    f_m = f(*geo.point_v(v_m)[2:])
+    f_m = f(*_at(geo.point_v(v_m)))
     s0, s1 = _chord(hv.w_f, f_f, w_m, f_m, line_min)
     w_b = hv.w_b
     R_b = [(fb - (a + b * w_b)) / (1.0 + w_b * w_b) for fb, a, b in zip(f_b, s0, s1)]
@@ -460,7 +467,7 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
     of f and the HG peak's breakpoints (no extra E1): near half in v (:func:`_residual_v`), far half in
     v up to v_top and beyond in w (:func:`_residual_w`)."""
     F = type(geo.h)
-    f, plan, nc = spec.angular, spec.plan, medium.channels()
+    f, plan, nc = spec.f, spec.plan, medium.channels()
     hv = _halves(geo, ends)
     peak_near, peak_far = _peak_breakpoints(geo, plan, spec.g)
     line_min, H_min = _line_min(geo, medium)
@@ -505,7 +512,7 @@ def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.
         for j, tj in enumerate(tau):
             v = dr.fma(delta, tj, c)
             t, xpos, wl, cos = geo.point_v(v)
-            fv = angular_fn(wl, cos)
+            fv = angular_fn(wl, cos, xpos)
             inv = 1.0 / (1.0 + v * v)
             for ch in range(nc):
                 acc[ch] = dr.fma(W[j], (fv[ch] - line(v, ch)) * inv, acc[ch])
@@ -535,7 +542,7 @@ def _residual_w(geo, sigma_t, H, angular_fn, K, w_lo, w_hi, bps, line, R_b, T_b,
             w = dr.minimum(dr.fma(delta, float(tj), c), -V_MIN)
             t, xpos, wl, cos = geo.point_w(w)
             T = dr.exp(-sigma_t * (t + geo.r(t)))
-            fv = angular_fn(wl, cos)
+            fv = angular_fn(wl, cos, xpos)
             inv = 1.0 / (1.0 + w * w)
             for ch in range(nc):
                 R = (fv[ch] - line(w, ch)) * inv
@@ -661,8 +668,9 @@ def _gauss_rule_v(geo, fb: _Fallback, f: Angular, kinks_v, medium: Medium) -> li
             s_ = (v - iv) / den                                  # u/sqrt(1+u^2) = (v^2-1)/(v^2+1)
             c_ = 2.0 / den                                       # 1/sqrt(1+u^2) = 2v/(1+v^2)
             wl = s_ * geo.d - c_ * geo.n                         # direction light -> x(t)
+            x_at = geo.o + geo.d * (geo.t_h + 0.5 * h * (v - iv))  # u = (v - 1/v)/2
             # mu = -s_; 1 - mu = 2v^2/(1+v^2) = c_ v, 1 + mu = 2/(1+v^2) = c_/v (as Geometry.point_v)
-            fv = f(wl, angular.Cosine(-s_, c_ * v, c_ * iv))
+            fv = f(wl, angular.Cosine(-s_, c_ * v, c_ * iv), x_at)
             # dt/r^2 = (2/h) dv/(1+v^2), 1/(1+v^2) = c_/(2v); half-width width/2
             weight = float(wj) * (width / h) * (0.5 * c_ * iv)
             hx = h * x                                           # (t + r) - (t_a + r_a)

@@ -32,6 +32,9 @@ PEAK_LADDER = (1.0, 4.0, 16.0, 64.0)
 #: the angular function: ``f(wl, cos) -> list of Float per channel`` (``wl``: unit direction light ->
 #: scattering point, ``cos``: the :class:`~.geometry.Cosine` of mu = dot(direction to light, d))
 Angular = Callable[..., list]
+#: a light path's transmittance relative to the medium's own: ``G(x) -> list of Float per channel`` with
+#: T_light(x) = e^{-sigma_t |x - p|} G(x) (``x``: the scattering point; see :attr:`LightSpec.transmit`)
+Transmit = Callable[..., list]
 
 
 @dataclass(frozen=True)
@@ -77,13 +80,26 @@ class LightSpec:
     ``p``: position; ``angular``: f = phase × intensity (:data:`Angular`); ``plan``: the
     :class:`FitPlan`; ``g``: the HG asymmetry array (positions of the peak breakpoints; only read when
     ``plan.ladder``); ``cutoff``: the spot's lit cone (None: lit everywhere); ``beam``: the spot's beam
-    cone, where the falloff has kinks (None: f smooth)."""
+    cone, where the falloff has kinks (None: f smooth). ``transmit``: for a light whose path to the
+    segment leaves the segment's medium (a light in another medium, in vacuum, or across a nested
+    medium), G(x) = T_light(x) e^{sigma_t |x - p|} (:data:`Transmit`), carried by the residual fit with
+    f (None: G = 1); ``crossings``: ``geo -> list of ray parameters`` (NaN = none) where G has kinks
+    (the light path crossing a boundary's edge)."""
     p: object
     angular: Angular
     plan: FitPlan = field(default_factory=FitPlan)
     g: object = None
     cutoff: Optional[Cone] = None
     beam: Optional[Cone] = None
+    transmit: Optional[Transmit] = None
+    crossings: Optional[Callable[..., list]] = None
+
+    def f(self, wl, cos, x):
+        """f G at the scattering point ``x`` (direction ``wl`` from the light, cosine ``cos``)."""
+        fv = self.angular(wl, cos)
+        if self.transmit is None:
+            return fv
+        return [a * b for a, b in zip(fv, _channels(self.transmit(x), len(fv)))]
 
     def geometry(self, o, d) -> Geometry:
         """The closest approach of the rays (o, d) to the light (built once per batch)."""
@@ -94,11 +110,13 @@ class LightSpec:
         return lit_interval(geo, self.p, self.cutoff, t_a, t_b)
 
     def kinks(self, geo: Geometry) -> list:
-        """Ray parameters (double precision, NaN = none) where f has kinks: the beam cone's crossings."""
+        """Ray parameters (double precision, NaN = none) where f G has kinks: the beam cone's crossings
+        and the light path's (``crossings``)."""
+        out = [] if self.crossings is None else list(self.crossings(geo))
         if self.beam is None:
-            return []
-        return angular.cone_crossings(geo.o, geo.d, self.p, self.beam.axis, self.beam.cos_angle,
-                                      geo=geo, double=True)
+            return out
+        return out + angular.cone_crossings(geo.o, geo.d, self.p, self.beam.axis, self.beam.cos_angle,
+                                            geo=geo, double=True)
 
     def lit(self, o, d, intervals: List[tuple], geo: Optional[Geometry] = None) -> "LitLight":
         """This light on the rays (o, d), lit on ``intervals`` (a list of ``(t_in, t_out)``, e.g. from
@@ -114,6 +132,11 @@ class LitLight:
     geo: Geometry
     intervals: List[tuple]
     kinks: list
+
+
+def _channels(g, n):
+    """A transmit factor's channels broadcast to ``n`` (a grey G serves every channel)."""
+    return g if len(g) == n else [g[0]] * n
 
 
 def lit_interval(geo: Geometry, p, cutoff: Optional[Cone], t_a, t_b):

@@ -148,7 +148,8 @@ class AirlightIntegrator(AnalyticBase):
         grey = mm.grey()
         st = spectrum_channels(sigma_t)
         med = dual.Medium([st[0]] if grey else st, spectrum_channels(sigma_s))
-        if len(mm.lights) == 1 and not mm.lights[0].is_spot and self.light_cutoff <= 0 and not self.shadowed():
+        if len(mm.lights) == 1 and not mm.lights[0].is_spot and self.light_cutoff <= 0 and not self.shadowed() \
+                and not mm.lit_through(mm.lights[0]):
             lm = mm.lights[0]
             return dr.select(active, self.light_radiance(mm, lm, o, d, [(t_a, t_b)], wavelengths,
                                                          active, med), 0.0)
@@ -163,7 +164,7 @@ class AirlightIntegrator(AnalyticBase):
             geo = lm.geometry(o, d)        # once for the whole batch: lit interval and bound
             t_in, t_out = lm.lit_interval(geo, t_a, t_b)
             mask = active & (t_out > t_in)
-            if self.light_cutoff > 0:
+            if self.light_cutoff > 0 and not mm.lit_through(lm):   # (the bound assumes a path in mm)
                 mask &= self.light_bound(mm, lm, geo, o, med, wavelengths) >= self.light_cutoff
             pieces = self.lit_pieces(lm, o, d, t_in, t_out, mask, sampler)
             self._add_light(total, mm, lm, *_stacked(pieces, n), o, d, wavelengths, med)
@@ -205,5 +206,8 @@ class AirlightIntegrator(AnalyticBase):
         """Single scattering from one light along its lit ``intervals`` (a list of (t_in, t_out), for
         a spot light already clipped to its cone: ``LightModel.lit_interval``) as a Spectrum: the
         model describes the light once (``LightModel.spec``), the core integrates it."""
-        spec = lm.spec(mm, d, wavelengths, active, width=dr.width(o), degree=self.degree, reduced=self.reduced)
+        through = mm.lit_through(lm)
+        spec = lm.spec(mm, d, wavelengths, active, width=dr.width(o), degree=self.degree, reduced=self.reduced,
+                       transmit=self._model.path_factor(lm, mm, wavelengths) if through else None,
+                       crossings=self._model.path_kinks(lm) if through else None)
         return spectrum_from_channels(dual.radiance(med, spec.lit(o, d, intervals)))

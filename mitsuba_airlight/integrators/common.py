@@ -13,7 +13,8 @@ import drjit as dr
 import mitsuba as mi
 
 from mitsuba_airlight.model import shadows
-from mitsuba_airlight.model.scene import SceneModel, SceneError, broadcast, medium_coefficients, transmittance, _is_null_bsdf
+from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
+                                          _is_null_bsdf, spectrum_from_channels)
 
 
 class AnalyticBase(mi.SamplingIntegrator):
@@ -64,6 +65,18 @@ class AnalyticBase(mi.SamplingIntegrator):
         """Whether the current scene's geometry can shadow its fog (and shadows are on): decided in
         Python, so scenes without occluders trace no visibility work at all."""
         return self.shadows and self._occluders is not None and self._occluders.any
+
+    def light_reaches(self, mm, lm, o, d, t, value, wavelengths, active):
+        """``value`` (an integrand at the point ``o + t d`` of medium ``mm`` with the transmittance
+        e^{-sigma_t r} of a path inside ``mm``) as light ``lm`` reaches it: times the light path's G
+        where the path leaves ``mm`` (:meth:`MediumModel.lit_through`), and 0 where the scene's
+        occluders hide the light (:meth:`unless_shadowed`). The baselines' light path, per quadrature
+        node or Monte Carlo sample."""
+        if mm.lit_through(lm):
+            ok = mi.Bool(active) & dr.isfinite(t)
+            x = o + d * dr.select(ok, t, 0.0)
+            value = value * spectrum_from_channels(self._model.path_factor(lm, mm, wavelengths)(x))
+        return self.unless_shadowed(lm, o, d, t, value, active)
 
     def unless_shadowed(self, lm, o, d, t, value, active):
         """``value`` where light ``lm`` sees the point ``o + t d`` past the scene's occluders, else 0:

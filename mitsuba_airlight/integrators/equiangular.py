@@ -198,7 +198,7 @@ class EquiangularIntegrator(AnalyticBase):
                 dtheta = fr.dtheta
                 t = fr.t_of(xi * dtheta)
                 f, r2, r2_c = scatter_term(mm, lm, fr, d, t, sigma_s, sigma_t, wavelengths, live)
-                f = self.unless_shadowed(lm, o, d, t, f, live)
+                f = self.light_reaches(mm, lm, o, d, t, f, wavelengths, live)
                 # f / r2 over the density h_c / (dtheta r2_c)
                 est = f * (r2_c / dr.maximum(r2, 1e-30)) * (dtheta / fr.h_c)
                 total += _finite(est, live) * inv_n

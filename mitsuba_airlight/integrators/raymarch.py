@@ -147,7 +147,7 @@ class RaymarchIntegrator(AnalyticBase):
                 t = dr.fma(mi.Float(i) + 0.5, dt, t_a)
                 for lm, fr in frames:
                     f, r2, _ = scatter_term(mm, lm, fr, d, t, sigma_s, sigma_t, wavelengths, live)
-                    f = self.unless_shadowed(lm, o, d, t, f, live)
+                    f = self.light_reaches(mm, lm, o, d, t, f, wavelengths, live)
                     L += f * (dt / dr.maximum(r2, 1e-30))
                 return i + 1, L
         else:
@@ -162,7 +162,7 @@ class RaymarchIntegrator(AnalyticBase):
                     half = 0.5 * fr.dtheta
                     t = fr.t_of(dr.fma(half, x, half))
                     f, r2, r2_c = scatter_term(mm, lm, fr, d, t, sigma_s, sigma_t, wavelengths, live)
-                    f = self.unless_shadowed(lm, o, d, t, f, live)
+                    f = self.light_reaches(mm, lm, o, d, t, f, wavelengths, live)
                     # dt / r2_c = dtheta / h_c. A node that float32 puts at theta = pi/2 (many
                     # nodes, t_b = inf) lands at t = inf, where the integrand's limit is 0 (e^{-σt t},
                     # and σs = 0 wherever σt = 0) but r2_c / r2 = inf / inf: it would turn the whole

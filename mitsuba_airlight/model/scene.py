@@ -23,6 +23,7 @@ import mitsuba as mi
 import numpy as np
 
 from mitsuba_airlight.core import angular
+from mitsuba_airlight.model.light_paths import LightPaths
 from mitsuba_airlight.model.shadows import Occluders
 from mitsuba_airlight.core.geometry import Geometry
 from mitsuba_airlight.core.light import Cone, FitPlan, LightSpec, lit_interval
@@ -58,9 +59,16 @@ def _is_null_bsdf(bsdf) -> bool:
 
 @dataclass
 class MediumModel:
+    """One homogeneous medium: ``lights``, the lights that light it; ``through``, the ids of those whose
+    light reaches it along a path that leaves it (another medium, vacuum, a nested medium: the path's
+    transmittance G enters the integrand, :mod:`light_paths`)."""
     medium: object
     name: str
     lights: list = field(default_factory=list)
+    through: set = field(default_factory=set)
+
+    def lit_through(self, lm) -> bool:
+        return id(lm) in self.through
 
     @property
     def phase(self):
@@ -262,23 +270,27 @@ class LightModel:
         return lit_interval(geo, self.position(), self.cones()[0], t_a, t_b)
 
     def spec(self, mm: "MediumModel", d, wavelengths, active=True, width: int = 1,
-             degree: Optional[int] = None, reduced: bool = True) -> LightSpec:
+             degree: Optional[int] = None, reduced: bool = True, transmit=None, crossings=None) -> LightSpec:
         """This light in medium ``mm`` as the core's :class:`~mitsuba_airlight.core.light.LightSpec`
         for a batch of ``width`` rays of direction ``d``: f = phase x intensity (Mitsuba's own
         intensity on the axis, the spot falloff in closed form, the medium's phase through
         :func:`phase_fn`), the spot's cones, and the fit plan decided here from the scene: the exact
-        closed form for an isotropic medium lit by a point light, else ``degree``, ``reduced`` and the
-        HG peak split for the medium's g."""
+        closed form for an isotropic medium lit by a point light along paths inside the medium, else
+        ``degree``, ``reduced`` and the HG peak split for the medium's g. ``transmit``/``crossings``:
+        the light path's G and its kinks where the light reaches ``mm`` through other media
+        (:meth:`MediumModel.lit_through`)."""
         p = broadcast(self.position(), width)
         intensity = self.intensity_fn(wavelengths, active, width=width)
         if mm.isotropic and not self.is_spot:
             I = spectrum_channels(intensity(None))
-            return LightSpec(p, lambda wl, cos: [x * angular.INV_FOURPI for x in I], FitPlan(exact=True))
+            f = lambda wl, cos: [x * angular.INV_FOURPI for x in I]  # noqa: E731
+            plan = FitPlan(exact=True) if transmit is None else FitPlan.of(None, degree, reduced)
+            return LightSpec(p, f, plan, transmit=transmit, crossings=crossings)
         rho = phase_fn(mm.phase, d, wavelengths, active)
         cutoff, beam = self.cones()
         return LightSpec(p, lambda wl, cos: spectrum_channels(intensity(wl) * rho(-wl, cos)),
-                         FitPlan.of(mm.hg_g(), degree, reduced), g=mm.hg_g_array(), cutoff=cutoff, beam=beam)
-
+                         FitPlan.of(mm.hg_g(), degree, reduced), g=mm.hg_g_array(), cutoff=cutoff, beam=beam,
+                         transmit=transmit, crossings=crossings)
 
 def phase_fn(phase, d, wavelengths, active=True):
     """``(to_light, cos) -> value`` of a phase function for light arriving from ``to_light`` and
@@ -354,6 +366,7 @@ def spectrum_from_channels(ch):
 class SceneModel:
     def __init__(self, scene, unsupported: str = "error"):
         self.scene = scene
+        self.unsupported = unsupported
         self.lights: List[LightModel] = []
         self.ignored: List[str] = []
         for e in scene.emitters():
@@ -439,15 +452,53 @@ class SceneModel:
             if not found:
                 medium = self.camera_medium
             lm.medium = medium
-            mm = self.medium_model(medium) if medium is not None else None
-            if mm is not None:
-                mm.lights.append(lm)
+        self._couple_lights()
+
+    def _couple_lights(self) -> None:
+        """Which lights light which media (``MediumModel.lights``) and which of those pairs need the
+        light path's transmittance (``MediumModel.through``). Without medium boundaries every light sits
+        in the one medium and lights it directly. With boundaries a light lights every medium (its
+        rays reach any of them through null boundaries: from another medium, from vacuum, across a
+        nested medium), through the light path's transmittance, except its own medium where all the
+        boundaries are convex shapes bounding that medium with the light inside (a fog box with its
+        lamp): a path between two points inside a convex region stays inside, so G = 1 there."""
+        transitions = [sh for sh in self.scene.shapes() if sh.is_medium_transition()]
+        self.light_paths = LightPaths.of(self.scene, _name)
+        for mm in self.media:
+            mm.lights, mm.through = [], set()
         for lm in self.lights:
-            if lm.medium is None and self.media:
-                raise SceneError(
-                    f"airlight: light {lm.name} is outside every participating medium; the analytic "
-                    f"model needs each light inside the medium it lights (its light would reach the fog "
-                    f"only through a medium boundary)")
+            for mm in self.media:
+                own = lm.medium is not None and self.medium_model(lm.medium) is mm
+                if not transitions:
+                    if own:
+                        mm.lights.append(lm)
+                    continue
+                if own and _inside_convex_bounds(lm, mm, transitions):
+                    mm.lights.append(lm)
+                    continue
+                if self.light_paths.reason:
+                    if self.unsupported == "ignore":
+                        if own:
+                            mm.lights.append(lm)
+                        self.ignored.append(f"light {lm.name} -> medium {mm.name}: {self.light_paths.reason}")
+                        continue
+                    raise SceneError(
+                        f"airlight: light {lm.name} reaches medium {mm.name} along paths through other media, "
+                        f"which the model follows only through closed convex null-BSDF boundaries in one "
+                        f"outside medium: {self.light_paths.reason}; set the integrator parameter "
+                        f"unsupported=\"ignore\" to render only each light's own medium, without them")
+                mm.lights.append(lm)
+                mm.through.add(id(lm))
+
+    def path_factor(self, lm, mm: MediumModel, wavelengths):
+        """``x -> G(x)`` (channels) of light ``lm``'s path to points of ``mm`` (:mod:`light_paths`)."""
+        G = self.light_paths.transmit(lm.position(), mm.medium, wavelengths,
+                                      lambda m, x, wl: medium_coefficients(m, x, wl, True)[1])
+        return lambda x: spectrum_channels(G(x))
+
+    def path_kinks(self, lm):
+        """``geo -> [t, ...]``: the kinks of light ``lm``'s G along the rays (:mod:`light_paths`)."""
+        return self.light_paths.crossings(dr.detach(lm.position()))
 
     def occluders(self, exact: bool = True):
         """The shapes that can shadow the fog (:class:`shadows.Occluders`; ``exact``: convex ones in
@@ -464,6 +515,22 @@ class SceneModel:
 # ------------------------------------------------------------------------------------------------
 # Transport helpers shared by the integrators
 # ------------------------------------------------------------------------------------------------
+
+def _inside_convex_bounds(lm, mm, shapes) -> bool:
+    """Every shape is a closed convex boundary of ``mm`` (its interior) with the light inside."""
+    from mitsuba_airlight.model import shadow_volumes
+    p = np.asarray(_values(lm.position()), dtype=float)
+    for sh in shapes:
+        inner = sh.interior_medium()
+        if inner is None or not (inner is mm.medium or inner.ptr == mm.medium.ptr):
+            return False
+        pieces = shadow_volumes.convex_of(sh)
+        if not pieces or any(c.kind != "closed" for c in pieces):
+            return False
+        if not any(all(np.dot(f.normal, p) - f.offset < 0 for f in c.faces) for c in pieces):
+            return False
+    return True
+
 
 def transmittance(scene, ray, medium, t_max, active, crossings: int):
     """Transmittance (Spectrum) along ``ray`` (unit direction) up to distance ``t_max``, starting

@@ -16,12 +16,10 @@ residual fit carries G with the phase and intensity. Checked here:
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
-from scipy import integrate
 
+import drjit as dr
 import mitsuba as mi
 
 from mitsuba_airlight.tools.render import ensure_variant, render
@@ -32,7 +30,6 @@ import mitsuba_airlight  # noqa: E402,F401
 from test_integrator import assert_agrees  # noqa: E402
 
 T = mi.ScalarTransform4f
-INV4PI = 1.0 / (4.0 * math.pi)
 
 
 def box_medium(mid, sigma_t, albedo=0.8, g=0.0):
@@ -167,3 +164,92 @@ def test_rays_against_float64_piecewise_transmittance(name):
     rel = np.abs(got[lit] - ref[lit]) / ref[lit]
     print(name, "rays", lit.sum(), "worst rel. error", rel.max(), "median", np.median(rel))
     assert rel.max() <= RAY_RTOL
+
+
+@pytest.mark.parametrize("medium", ["a", "b"])
+def test_sigma_t_gradient_of_every_medium_on_the_light_path(medium):
+    """d image / d sigma_t of box A (the lamp's; it enters box B's pixels only through G) and of box B,
+    forward mode against Richardson-extrapolated central differences (steps 1 % and 2 % of the value):
+    every pixel within 1e-3 of the largest derivative (measured: 1.6e-5 for A), and A's derivative on
+    the right half of the image (box B) is not zero: it comes through the light path."""
+    cam_ = cam(res=16)
+    cam_["sampler"] = {"type": "stratified", "sample_count": 1, "jitter": False}
+    d = SCENES["two_boxes_lamp_in_a"]()
+    d["sensor"] = cam_
+    scene = mi.load_dict({"type": "scene", **d, "integrator": {"type": "airlight"}})
+    params = mi.traverse(scene)
+    key = f"{medium}.sigma_t.value.value"
+    base = float(np.asarray(params[key]).ravel()[0])
+
+    def put(v, grad=False):
+        x = mi.Float(v)
+        dr.make_opaque(x)
+        params[key] = x
+        if grad:
+            dr.enable_grad(params[key])
+        params.update()
+    try:
+        put(base, True)
+        dr.set_grad(params[key], 1.0)
+        img = mi.render(scene, params, spp=1)
+        dr.forward_to(img)
+        g = np.asarray(dr.grad(img), float)
+        dr.disable_grad(params[key])
+        diff = {}
+        for h in (0.01, 0.02):
+            put(base * (1 + h))
+            up = np.asarray(mi.render(scene, spp=1), float)
+            put(base * (1 - h))
+            diff[h] = (up - np.asarray(mi.render(scene, spp=1), float)) / (2 * h * base)
+    finally:
+        put(base)
+    fd = (4 * diff[0.01] - diff[0.02]) / 3
+    err = float(np.abs(g - fd).max() / np.abs(fd).max())
+    print(medium, "sigma_t: worst pixel error / largest", err, "box B half", g[:, 8:].sum(), fd[:, 8:].sum())
+    assert np.all(np.isfinite(g)) and err <= 1e-3
+    if medium == "a":
+        assert abs(fd[:, 8:].sum()) > 0.01 * np.abs(fd).sum() and np.sign(g[:, 8:].sum()) == np.sign(fd[:, 8:].sum())
+
+
+def test_coupling_of_lights_and_media():
+    """Which (light, medium) pairs are traced: a fog box with its lamp inside and no other boundary keeps
+    the direct path (G = 1: the exact isotropic kernel); with a second box, a lamp in box A lights both
+    boxes through G (a path inside A is not known to stay clear of B without looking); a lamp in vacuum
+    lights both boxes through G."""
+    from mitsuba_airlight.model.scene import SceneModel
+    single = SceneModel(mi.load_dict({"type": "scene", "fog": box_medium("fog", 0.5), "box": fog_box("fog", (0, 0, 0), 1.0),
+                                      "lamp": {"type": "point", "position": [0.1, 0.2, 0.0], "intensity": 1.0},
+                                      "sensor": cam()}))
+    (mm,) = single.media
+    assert [lm.name for lm in mm.lights] == ["'lamp' (PointLight)"] and not mm.lit_through(mm.lights[0])
+    for name, lit_through in (("two_boxes_lamp_in_a", {"a": True, "b": True}),
+                              ("lamp_between_boxes", {"a": True, "b": True})):
+        model = SceneModel(scene_of(name, {"type": "airlight"}))
+        for mm in model.media:
+            assert len(mm.lights) == 1, (name, mm.name)
+            assert mm.lit_through(mm.lights[0]) == lit_through[mm.medium.id()], (name, mm.name)
+
+
+@pytest.mark.parametrize("case", ["nested", "not_convex"])
+def test_boundaries_outside_the_model_are_refused_by_name(case):
+    """Light paths through boundaries the model does not follow (a box inside another box: media with
+    different outsides; a boundary that is not a closed convex shape) raise a SceneError naming the
+    shape and the reason, and with unsupported="ignore" render each light's own medium only, listed."""
+    from mitsuba_airlight.errors import SceneError
+    from mitsuba_airlight.model.scene import SceneModel
+    d = {"outer": box_medium("outer", 0.3), "inner_m": box_medium("inner_m", 1.0),
+         "lamp": {"type": "point", "position": [1.2, 0.0, 0.0], "intensity": 3.0}, "sensor": cam()}
+    if case == "nested":
+        d["box"] = fog_box("outer", (0, 0, 0), 2.0)
+        d["inner"] = fog_box("inner_m", (-0.5, 0, 0), 0.5, exterior="outer")
+        words = "different media outside them"
+    else:
+        d["box"] = fog_box("outer", (0, 0, 0), 2.0)
+        d["disk"] = {"type": "disk", "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "inner_m"},
+                     "to_world": T().translate([3.0, 0, 0])}
+        words = "is not a closed convex shape"
+    scene = mi.load_dict({"type": "scene", **d})
+    with pytest.raises(SceneError, match=words):
+        SceneModel(scene)
+    model = SceneModel(scene, unsupported="ignore")
+    assert model.ignored and words in model.ignored[0]

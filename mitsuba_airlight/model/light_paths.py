@@ -60,7 +60,7 @@ class LightPaths:
     @staticmethod
     def of(scene, name_of) -> "LightPaths":
         """The media model of ``scene`` (``name_of``: how a shape is named in messages)."""
-        shapes = [sh for sh in scene.shapes() if sh.is_medium_transition()]
+        shapes = media_boundaries(scene)
         outside = {_key(sh.exterior_medium()) for sh in shapes}
         if len(outside) > 1:
             return LightPaths(reason="medium boundaries with different media outside them (nested or "
@@ -119,6 +119,13 @@ def _length_dir(v):
     u = v / dr.maximum(m, 1e-30)
     n = dr.norm(u)
     return m * n, u / dr.maximum(n, 1e-30)
+
+
+def media_boundaries(scene) -> list:
+    """The shapes where the medium changes (a null boundary with the same medium on both sides changes
+    nothing a light path sees)."""
+    return [sh for sh in scene.shapes()
+            if sh.is_medium_transition() and _key(sh.interior_medium()) != _key(sh.exterior_medium())]
 
 
 def _chord(piece, p, w, r):

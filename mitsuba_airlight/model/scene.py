@@ -23,7 +23,7 @@ import mitsuba as mi
 import numpy as np
 
 from mitsuba_airlight.core import angular
-from mitsuba_airlight.model.light_paths import LightPaths
+from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
 from mitsuba_airlight.core.geometry import Geometry
 from mitsuba_airlight.core.light import Cone, FitPlan, LightSpec, lit_interval
@@ -462,7 +462,7 @@ class SceneModel:
         nested medium), through the light path's transmittance, except its own medium where all the
         boundaries are convex shapes bounding that medium with the light inside (a fog box with its
         lamp): a path between two points inside a convex region stays inside, so G = 1 there."""
-        transitions = [sh for sh in self.scene.shapes() if sh.is_medium_transition()]
+        transitions = media_boundaries(self.scene)
         self.light_paths = LightPaths.of(self.scene, _name)
         for mm in self.media:
             mm.lights, mm.through = [], set()

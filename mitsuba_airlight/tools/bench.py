@@ -386,21 +386,41 @@ def fmt_t(t) -> str:
 # frame-time targets
 # ---------------------------------------------------------------------------------------------
 def frame_times(scene, integrators: dict, rounds: int, seed: int = 0) -> dict:
-    """name -> {median_s, first_s} for ``mi.render(scene, integrator, spp=1)``, interleaved rounds."""
+    """name -> {median_s, first_s, launches} for ``mi.render(scene, integrator, spp=1)``, interleaved
+    rounds; ``launches``: the kernels one frame launches (Dr.Jit's kernel history, after the first
+    call: compiled kernels are cached)."""
     import mitsuba as mi
 
-    first, times = {}, {k: [] for k in integrators}
+    first, times, launches = {}, {k: [] for k in integrators}, {}
     for k, integ in integrators.items():
         t = time.perf_counter()
         mi.render(scene, integrator=integ, spp=1, seed=seed)
         first[k] = time.perf_counter() - t
+    for k, integ in integrators.items():
+        launches[k] = kernel_launches(lambda: mi.render(scene, integrator=integ, spp=1, seed=seed))
     for r in range(rounds):
         for k, integ in integrators.items():
             t = time.perf_counter()
             mi.render(scene, integrator=integ, spp=1, seed=seed)
             times[k].append(time.perf_counter() - t)
-    return {k: {"median_s": float(np.median(times[k])), "first_s": first[k], "times": times[k]}
-            for k in integrators}
+    return {k: {"median_s": float(np.median(times[k])), "first_s": first[k], "times": times[k],
+                "launches": launches[k]} for k in integrators}
+
+
+def kernel_launches(fn) -> int:
+    """JIT kernels launched while ``fn()`` runs and its result is evaluated (Dr.Jit's kernel history)."""
+    import drjit as dr
+
+    dr.eval()
+    dr.sync_thread()
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        dr.eval(fn())
+        dr.sync_thread()
+        return sum(1 for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
 
 
 def choose_cutoff(scene_path, args) -> tuple[float, list]:
@@ -461,8 +481,9 @@ def run_targets(args, results: dict) -> list[dict]:
                      f"{ft['airlight_noshadow']['median_s'] / ft['floor']['median_s']:.1f}×")
         rows.append({"what": f"{name}: airlight / floor frame time", "target": f"≤ {target:g}×",
                      "measured": f"{ratio:.2f}×", "met": ratio <= target,
-                     "note": (f"floor {fmt_t(ft['floor']['median_s'])}, airlight "
-                              f"{fmt_t(ft['airlight']['median_s'])} (first call "
+                     "note": (f"floor {fmt_t(ft['floor']['median_s'])} ({ft['floor']['launches']} launches), "
+                              f"airlight {fmt_t(ft['airlight']['median_s'])} ({ft['airlight']['launches']} "
+                              f"launches per frame; first call "
                               f"{fmt_t(ft['airlight']['first_s'])}){extra}" + (f"; {note}" if note else ""))})
     if not args.target_scenes or "hg_halo" in args.target_scenes:
         log(f"[targets] hg_halo reduced vs unreduced {R}x{R}")

@@ -182,12 +182,24 @@ def test_null_boundaries_are_recognised(bsdf, null):
 
 def test_opaque_shapes_in_fog_are_fine():
     """A diffuse shape whose exterior is the fog (as Mitsuba scenes declare objects in a medium) is
-    not a boundary the model cannot follow: accepted."""
-    scene = mi.load_dict(scene_dict(extra={"ball": {"type": "sphere", "radius": 0.3, "center": [0, 0, 2],
-                                                     "bsdf": {"type": "diffuse"},
-                                                     "exterior": {"type": "ref", "id": "fog"}}}))
+    not a boundary the model cannot follow (nor a boundary light paths cross: it stops light, a
+    shadow): accepted, and it renders finite values. The render runs in a fresh process: with spheres
+    of earlier tests' scenes still alive in this one, Dr.Jit 1.5 emitted the sphere's
+    compute_surface_interaction callable twice into one kernel ("jit_llvm_compile(): invalid
+    redefinition of function", a fatal abort; upstream, depending on which scenes are alive)."""
+    scene = mi.load_dict(scene_dict(extra=BALL_IN_FOG))
     mitsuba_airlight.validate(scene)
-    assert np.all(np.isfinite(np.array(mi.render(scene, spp=4))))
+    code = ("import numpy as np, mitsuba as mi\n"
+            "mi.set_variant('llvm_ad_rgb')\n"
+            "import mitsuba_airlight, test_bad_input as t\n"
+            "img = np.array(mi.render(mi.load_dict(t.scene_dict(extra=t.BALL_IN_FOG)), spp=4))\n"
+            "assert np.all(np.isfinite(img)) and img.max() > 0, img\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parent, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+
+
+BALL_IN_FOG = {"ball": {"type": "sphere", "radius": 0.3, "center": [0, 0, 2], "bsdf": {"type": "diffuse"},
+                        "exterior": {"type": "ref", "id": "fog"}}}
 
 
 def test_rgb_albedo_above_one_rejected_by_mitsuba():

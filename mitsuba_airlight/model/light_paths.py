@@ -122,10 +122,13 @@ def _length_dir(v):
 
 
 def media_boundaries(scene) -> list:
-    """The shapes where the medium changes (a null boundary with the same medium on both sides changes
-    nothing a light path sees)."""
+    """The shapes a light path passes from one medium into another: null-BSDF medium transitions with
+    different media on their two sides (an opaque shape in fog, its ``exterior`` the fog, stops light
+    instead: a shadow; a null boundary with the same medium on both sides changes nothing)."""
     return [sh for sh in scene.shapes()
-            if sh.is_medium_transition() and _key(sh.interior_medium()) != _key(sh.exterior_medium())]
+            if sh.is_medium_transition() and sh.bsdf() is not None
+            and mi.has_flag(sh.bsdf().flags(), mi.BSDFFlags.Null)
+            and _key(sh.interior_medium()) != _key(sh.exterior_medium())]
 
 
 def _chord(piece, p, w, r):

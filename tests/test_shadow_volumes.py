@@ -249,6 +249,22 @@ def test_which_shapes_are_convex():
     assert [c.kind for c in occ.convex] == ["planar"] and occ.sampled is not None
 
 
+def test_finely_tessellated_meshes_are_left_to_sampled_visibility():
+    """A planar, convex mesh of more than MAX_TRIANGLES triangles (a 17 x 17 grid: 578) is not taken in
+    closed form (its faces would each be clip planes in the per-ray kernel)."""
+    k = 18
+    g = np.stack(np.meshgrid(np.arange(k), np.arange(k), indexing="ij"), -1).reshape(-1, 2).astype(np.float32)
+    v = np.c_[g, np.zeros(len(g), np.float32)]
+    quads = [(i * k + j, (i + 1) * k + j, (i + 1) * k + j + 1, i * k + j + 1) for i in range(k - 1) for j in range(k - 1)]
+    f = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))], np.uint32)
+    mesh = mi.Mesh("grid", len(v), len(f))
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = v.ravel()
+    params["faces"] = f.ravel()
+    params.update()
+    assert len(f) > sv.MAX_TRIANGLES and sv.convex_of(mesh) is None
+
+
 def test_open_bent_mesh_is_not_convex():
     """Two rectangles meeting along an edge at 90 degrees (an open, bent mesh: a book standing open)."""
     mesh = mi.Mesh("tent", 6, 4)

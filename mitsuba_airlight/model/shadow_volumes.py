@@ -26,7 +26,9 @@ interval. It is found per lane as follows:
 What is exact: everything above, to float32 rounding of the plane and quadric coefficients (measured in
 ``tests/test_shadow_volumes.py`` against float64 segment tests: interval ends within 1e-5 of the
 distance). Not covered here (left to the sampled visibility of :mod:`shadows`): meshes that are not
-convex, open non-planar meshes, and Mitsuba's other analytic shapes (disk, cylinder: an open tube).
+convex, open non-planar meshes, meshes of more than :data:`MAX_TRIANGLES` triangles or pieces of more
+than :data:`MAX_FACES` faces (a finely tessellated convex mesh), and Mitsuba's other analytic shapes
+(disk, cylinder: an open tube).
 
 The geometry is read on the host when the scene model is built (:func:`convex_of`) and again at every
 render (``shadows.Occluders.refreshed``), so shapes moved through ``params.update()`` stay right; their
@@ -49,6 +51,11 @@ PLANE_TOL = 1e-5
 #: lit face lies on the plane up to float32 rounding (~1e-7), and at grazing incidence rounding put
 #: the last ~1e-3 of a ray meeting a lit floor at 1e-5 rad beyond it (6e-4 of its light lost)
 PLANE_INSET = 1e-6
+#: meshes with more triangles, or convex pieces with more faces, go to sampled visibility: each face is
+#: about five clip planes in the per-ray kernel (the window frame's 7 boxes are 42 faces), and the
+#: host-side plane grouping is quadratic in the triangles (read again before every render)
+MAX_TRIANGLES = 512
+MAX_FACES = 32
 #: at most this many convex occluders are handled in closed form; the lit gaps between them are found
 #: with K^2 comparisons per ray (:func:`shadows._gaps`), and beyond 16 the sampled visibility is cheaper
 MAX_EXACT = 16
@@ -210,7 +217,7 @@ def convex_of(shape) -> list[ConvexShape] | None:
         return None
     v = np.array(shape.vertex_positions_buffer(), dtype=np.float64).reshape(-1, 3)
     tri = np.array(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)
-    if len(tri) == 0:
+    if len(tri) == 0 or len(tri) > MAX_TRIANGLES:
         return None
     size = float(np.linalg.norm(v.max(0) - v.min(0)))
     if size == 0:
@@ -256,7 +263,7 @@ def _convex_piece(v, tri, merged, name, shape) -> ConvexShape | None:
     """One connected piece: a convex planar polygon, a closed convex polyhedron, or None."""
     size = float(np.linalg.norm(v[tri].reshape(-1, 3).max(0) - v[tri].reshape(-1, 3).min(0)))
     groups = _planes(v, tri, PLANE_TOL * size)
-    if groups is None:
+    if groups is None or len(groups) > MAX_FACES:
         return None
     if len(groups) == 1:
         face = _polygon(v, tri, groups[0], PLANE_TOL * size)

@@ -2,6 +2,7 @@
 equiangular angle), the real-time engines' method."""
 from __future__ import annotations
 
+import functools
 import math
 
 import drjit as dr
@@ -15,6 +16,17 @@ from mitsuba_airlight.integrators.equiangular import equiangular_frame, scatter_
 #: an infinite segment is marched (rule "midpoint") up to where e^{-σt t} falls below this
 TRUNCATION = 1e-4
 RULES = ("midpoint", "gauss")
+
+
+@functools.lru_cache(maxsize=None)
+def _gauss_rule(n: int):
+    """The n-point Gauss–Legendre rule: the core's (NumPy's ``leggauss``, an O(n^3) eigen-solve) up to
+    128 nodes, SciPy's ``roots_legendre`` beyond (NumPy took ~7 min at 16384 nodes, the bench's
+    reference, SciPy 6.8 s; the two agree to 1.1e-16 in the nodes and 2.2e-14 in the weights at 1024)."""
+    if n <= 128:
+        return gauss_legendre(n)
+    from scipy.special import roots_legendre
+    return roots_legendre(n)
 
 
 class RaymarchIntegrator(AnalyticBase):
@@ -127,7 +139,7 @@ class RaymarchIntegrator(AnalyticBase):
             raise SceneError(f"raymarch: parameter 'max_distance' must be finite and > 0, "
                              f"got {self.max_distance}")
         if self.rule == "gauss":
-            x, w = gauss_legendre(self.steps)
+            x, w = _gauss_rule(self.steps)
             self._nodes = [float(v) for v in x]
             self._weights = [float(v) for v in w]
 

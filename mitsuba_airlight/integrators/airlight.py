@@ -6,10 +6,12 @@ import drjit as dr
 import mitsuba as mi
 
 from mitsuba_airlight.core import dual
-from mitsuba_airlight.model.scene import (SceneError, medium_coefficients, spectrum_channels,
-                                          spectrum_from_channels)
+from mitsuba_airlight.core.light import LitLight
+from mitsuba_airlight.model import shadows
+from mitsuba_airlight.model.scene import (SceneError, light_spec, medium_coefficients, spectrum_channels,
+                                          spectrum_from_channels, stack_lights)
 from mitsuba_airlight.integrators.common import AnalyticBase
-from mitsuba_airlight.model.lanes import compacted as _compacted
+from mitsuba_airlight.model.lanes import compacted as _compacted, gathered
 
 
 def _stacked(pieces, n):
@@ -148,27 +150,93 @@ class AirlightIntegrator(AnalyticBase):
         grey = mm.grey()
         st = spectrum_channels(sigma_t)
         med = dual.Medium([st[0]] if grey else st, spectrum_channels(sigma_s))
-        if len(mm.lights) == 1 and not mm.lights[0].is_spot and self.light_cutoff <= 0 and not self.shadowed() \
+        if len(mm.lights) == 1 and not mm.lights[0].is_spot and self.light_cutoff <= 0 and not self.shadowed(mm.lights[0]) \
                 and not mm.lit_through(mm.lights[0]):
             lm = mm.lights[0]
             return dr.select(active, self.light_radiance(mm, lm, o, d, [(t_a, t_b)], wavelengths,
                                                          active, med), 0.0)
-        # Several lights or spots: one kernel per light, on the compacted set of rays the light
-        # reaches (its cone interval is not empty, and its bound is above light_cutoff). The
-        # light's parameters are opaque, so lights of one kind share one compiled kernel (a street
-        # of 16 lamps compiles once), and gather/scatter keep AD recording every light.
         dr.eval(o, d, t_a, t_b, wavelengths, active, med.sigma_t, med.sigma_s)
         n = dr.width(o)
         total = dr.zeros(mi.Spectrum, n)
-        for lm in mm.lights:
+        loops, singles = self._light_loops(mm, wavelengths)
+        for group in loops:
+            total += self._loop_radiance(mm, group, o, d, t_a, t_b, wavelengths, active, med)
+        # The others (a light path through other media, sampled visibility, gradients tracked): one
+        # kernel per light, on the compacted set of rays the light reaches (its cone interval is
+        # not empty, and its bound is above light_cutoff). The light's parameters are opaque, so
+        # lights of one kind share one compiled kernel, and gather/scatter keep AD recording.
+        for lm in singles:
             geo = lm.geometry(o, d)        # once for the whole batch: lit interval and bound
             t_in, t_out = lm.lit_interval(geo, t_a, t_b)
             mask = active & (t_out > t_in)
             if self.light_cutoff > 0 and not mm.lit_through(lm):   # (the bound assumes a path in mm)
-                mask &= self.light_bound(mm, lm, geo, o, med, wavelengths) >= self.light_cutoff
+                prm = lm.light_params(wavelengths)
+                mask &= self.light_bound(mm, prm, geo, o, med) >= self.light_cutoff
             pieces = self.lit_pieces(lm, o, d, t_in, t_out, mask, sampler)
             self._add_light(total, mm, lm, *_stacked(pieces, n), o, d, wavelengths, med)
         return dr.select(active, total, 0.0)
+
+    # -- the light loop: one traced kernel for all lights of a kind --
+    def _light_loops(self, mm, wavelengths):
+        """The lights of ``mm`` split into groups that one symbolic loop serves (lights of one kind:
+        point / spot / spot with a beam edge, with the same closed-form occluders) and the rest,
+        integrated one kernel per light: a light path through other media (G is built per light),
+        sampled visibility (compaction per visibility change), a spectral variant (the intensity
+        depends on each ray's wavelengths), or a tracked gradient (Dr.Jit differentiates symbolic
+        loops in reverse mode only by storing every iteration's state)."""
+        if not self.loops_lights(wavelengths):
+            return [], list(mm.lights)
+        groups, singles = {}, []
+        for lm in mm.lights:
+            occ = self.occluders_of(lm) if self.shadowed(lm) else None
+            if mm.lit_through(lm) or (occ is not None and occ.sampled is not None):
+                singles.append(lm)
+                continue
+            key = (lm.is_spot, lm.has_beam_edge, tuple(id(c) for c in occ.convex) if occ else ())
+            groups.setdefault(key, (occ, []))[1].append(lm)
+        return list(groups.values()), singles
+
+    def _loop_radiance(self, mm, group, o, d, t_a, t_b, wavelengths, active, med):
+        """Single scattering from a group of lights (:meth:`_light_loops`) in one symbolic loop over
+        them: their parameters stacked (one entry per light, read back per ray), and per light the
+        cone interval, ``light_cutoff`` and the closed-form shadows' lit gaps decided per ray inside
+        the kernel, where the work is skipped for SIMD packets that the light does not reach."""
+        occ, lights = group
+        beam_edge = lights[0].has_beam_edge
+        stack = stack_lights(lights, wavelengths)
+        convex = occ.convex if occ is not None else []
+        setups = [c.setup(stack.p) for c in convex]
+        dr.eval(setups)
+        M = len(lights)
+
+        def body(i, total):
+            prm = stack.gather(i)
+            spec = light_spec(prm, beam_edge, mm, d, wavelengths, True, self.degree, self.reduced)
+            geo = spec.geometry(o, d)
+            t_in, t_out = spec.lit_interval(geo, t_a, t_b)
+            reach = active & (t_out > t_in)
+            if self.light_cutoff > 0:
+                reach &= self.light_bound(mm, prm, geo, o, med) >= self.light_cutoff
+            lit = LitLight(spec, geo, [], spec.kinks(geo))
+            if convex:
+                here = gathered(setups, i)
+                ivs = [c.interval(s, o, d, t_in, t_out) for c, s in zip(convex, here)]
+                T = type(t_in)
+                pieces = list(zip(*shadows._gaps([T(lo) for lo, _ in ivs], [T(hi) for _, hi in ivs],
+                                                 t_in, t_out)))
+            else:
+                pieces = [(t_in, t_out, mi.Bool(True))]
+            return i + 1, total + _sum_pieces(pieces, reach, lambda a, b: self._piece(med, lit, a, b))
+
+        i = dr.zeros(mi.UInt32, dr.width(o))
+        _, total = dr.while_loop((i, dr.zeros(mi.Spectrum, dr.width(o))), lambda i, total: i < M, body,
+                                 label="airlight lights")
+        return total
+
+    @staticmethod
+    def _piece(med, lit, a, b):
+        return mi.Spectrum(spectrum_from_channels(dual.radiance(
+            med, LitLight(lit.spec, lit.geo, [(a, b)], lit.kinks))))
 
     def _add_light(self, total, mm, lm, mask, t_in, t_out, ray_of, o, d, wavelengths, med):
         """``total += `` the light's radiance on the lit pieces (lanes of ``mask``: piece [t_in,
@@ -187,20 +255,17 @@ class AirlightIntegrator(AnalyticBase):
         dr.scatter_reduce(dr.ReduceOp.Add, total, L if n_lit else dr.detach(L), ray, keep)
         dr.eval(total)
 
-    def light_bound(self, mm, lm, geo, o, med, wavelengths):
+    def light_bound(self, mm, prm, geo, o, med):
         """Upper bound of one light's single scattering along the whole ray line:
-        σ_s I ρ_max π/h e^{-σ_t |p - o|} (t + r >= |p - o|, and ∫ dt/r² = π/h); ``geo``: the
-        batch's :meth:`LightModel.geometry`."""
-        p = lm.position()
+        σ_s I ρ_max π/h e^{-σ_t |p - o|} (t + r >= |p - o|, and ∫ dt/r² = π/h); ``prm``: the light's
+        :class:`LightParams` (``I0``: its largest intensity), ``geo``: the rays' closest approach."""
         g = mm.hg_g()
         rho_max = dual.angular.INV_FOURPI * ((1 + abs(g)) / (1 - abs(g)) ** 2 if g else 1.0)
-        I = lm.intensity_toward(p + (lm.spot_axis() if lm.is_spot else mi.Vector3f(1, 0, 0)),
-                                wavelengths)
-        I_max = dr.max(I) if dr.size_v(I) > 1 else I
+        I_max = dr.max(prm.I0) if dr.size_v(prm.I0) > 1 else prm.I0
         ss_max = med.sigma_s[0]
         for x in med.sigma_s[1:]:
             ss_max = dr.maximum(ss_max, x)
-        return ss_max * I_max * rho_max * math.pi / geo.h * dr.exp(-med.sigma_t_min() * dr.norm(p - o))
+        return ss_max * I_max * rho_max * math.pi / geo.h * dr.exp(-med.sigma_t_min() * dr.norm(prm.p - o))
 
     def light_radiance(self, mm, lm, o, d, intervals, wavelengths, active, med):
         """Single scattering from one light along its lit ``intervals`` (a list of (t_in, t_out), for
@@ -211,3 +276,28 @@ class AirlightIntegrator(AnalyticBase):
                        transmit=self._model.path_factor(lm, mm, wavelengths) if through else None,
                        crossings=self._model.path_kinks(lm) if through else None)
         return spectrum_from_channels(dual.radiance(med, spec.lit(o, d, intervals)))
+
+
+def _sum_pieces(pieces, reach, integrate):
+    """Σ over the lit pieces ``[(t_in, t_out, ok), ...]`` of ``integrate(t_in, t_out)`` on the lanes of
+    ``reach & ok``, traced once: a symbolic loop over the piece slots (each read by a select chain), the
+    integration under a symbolic ``if`` so that SIMD packets without a lit piece in the slot skip it."""
+    def one(a, b, ok):
+        run = reach & ok
+        L = dr.if_stmt((a, b), run, lambda a, b: integrate(a, b), lambda a, b: dr.zeros(mi.Spectrum, dr.width(run)))
+        return dr.select(run, L, 0.0)
+    if len(pieces) == 1:
+        return one(*pieces[0])
+
+    def pick(j, k):
+        out = pieces[0][k]
+        for s, pc in enumerate(pieces[1:], 1):
+            out = dr.select(j == s, pc[k], out)
+        return out
+
+    def body(j, acc):
+        return j + 1, acc + one(pick(j, 0), pick(j, 1), pick(j, 2))
+
+    j = dr.zeros(mi.UInt32, dr.width(reach))
+    return dr.while_loop((j, dr.zeros(mi.Spectrum, dr.width(reach))), lambda j, acc: j < len(pieces), body,
+                         label="airlight lit pieces")[1]

@@ -14,7 +14,7 @@ import mitsuba as mi
 
 from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
-                                          _is_null_bsdf, spectrum_from_channels)
+                                          _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
 
 
 class AnalyticBase(mi.SamplingIntegrator):
@@ -60,11 +60,35 @@ class AnalyticBase(mi.SamplingIntegrator):
         moved them, and a host read inside a trace would change it)."""
         if self._occluders is not None:
             self._occluders = self._occluders.refreshed()
+            balls = self._occluders.rest_balls()
+            self._light_occluders = {id(lm): self._occluders.for_light(*cone, rest_balls=balls)
+                                     for lm, cone in zip(self._model.lights, self._model.host_cones())}
 
-    def shadowed(self) -> bool:
-        """Whether the current scene's geometry can shadow its fog (and shadows are on): decided in
-        Python, so scenes without occluders trace no visibility work at all."""
-        return self.shadows and self._occluders is not None and self._occluders.any
+    def occluders_of(self, lm):
+        """The occluders that can shadow light ``lm`` (:meth:`shadows.Occluders.for_light`: a spot
+        only meets those in its cone), for its pose at the last ``render()`` (read again at each:
+        a light moved by ``params.update()`` gets its occluders again)."""
+        cache = self.__dict__.setdefault("_light_occluders", {})
+        if id(lm) not in cache:
+            cache[id(lm)] = self._occluders.for_light(*lm.host_cone())
+        return cache[id(lm)]
+
+    def shadowed(self, lm=None) -> bool:
+        """Whether the current scene's geometry can shadow its fog (and shadows are on), for light
+        ``lm`` (None: for any light): decided in Python, so scenes (and lights) without occluders
+        trace no visibility work at all."""
+        if not self.shadows or self._occluders is None:
+            return False
+        if lm is None:
+            return self._occluders.any
+        return self.occluders_of(lm).any
+
+    def loops_lights(self, wavelengths) -> bool:
+        """Whether the lights may be integrated in a symbolic loop over them (one traced kernel for
+        all, their parameters stacked): no gradient tracked in the scene (Dr.Jit differentiates a
+        symbolic loop in reverse mode only by storing every iteration's state), and an RGB or
+        monochromatic variant (in a spectral one the intensity depends on each ray's wavelengths)."""
+        return dr.size_v(wavelengths) == 0 and not getattr(self, "_gradients", True)
 
     def light_reaches(self, mm, lm, o, d, t, value, wavelengths, active):
         """``value`` (an integrand at the point ``o + t d`` of medium ``mm`` with the transmittance
@@ -84,12 +108,12 @@ class AnalyticBase(mi.SamplingIntegrator):
         non-finite ``t`` are not queried). The baselines' visibility, per quadrature node or Monte
         Carlo sample (shadow-mapped ray marching). ``value`` itself, and nothing traced, where
         :meth:`shadowed` is false. Detached: visibility is a step function of the pose."""
-        if not self.shadowed():
+        if not self.shadowed(lm):
             return value
         with dr.suspend_grad():
             ok = mi.Bool(active) & dr.isfinite(t)
             x = dr.detach(o) + dr.detach(d) * dr.select(ok, dr.detach(t), 0.0)
-            vis = self._occluders.visible(x, dr.detach(lm.position()), ok)
+            vis = self.occluders_of(lm).visible(x, dr.detach(lm.position()), ok)
         return dr.select(vis, value, 0.0)
 
     def lit_pieces(self, lm, o, d, t_in, t_out, mask, sampler):
@@ -99,12 +123,13 @@ class AnalyticBase(mi.SamplingIntegrator):
         occluders, differentiable in the light's pose (the moving shadow edges are part of the
         derivative); sampled visibility, jittered by one sampler dimension, for the rest (detached:
         the motion of those edges is not differentiated)."""
-        if not self.shadowed():
+        if not self.shadowed(lm):
             return [(mask, t_in, t_out)]
         F = type(o.x)
-        sampled = self._occluders.sampled is not None
+        occ = self.occluders_of(lm)
+        sampled = occ.sampled is not None
         xi = sampler.next_1d(mask) if sampler is not None and sampled else F(0.5)
-        iv = shadows.lit_intervals(self._occluders, dr.detach(o), dr.detach(d), t_in, t_out,
+        iv = shadows.lit_intervals(occ, dr.detach(o), dr.detach(d), t_in, t_out,
                                    lm.position(), xi, self.shadow_samples, self.shadow_refine, mask)
         dr.eval(iv.t_in, iv.t_out, iv.lit)
         return [(mask & lit, a, b) for a, b, lit in zip(iv.t_in, iv.t_out, iv.lit)]
@@ -207,6 +232,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         walk: surface direct lighting.
         """
         model = self.model(scene)
+        self._gradients = tracks_gradients(mi.traverse(scene))
         # re-validate parameters that params.update() may have changed
         for obj in model.media + model.lights:
             obj.validate()
@@ -234,7 +260,7 @@ class AnalyticBase(mi.SamplingIntegrator):
             active = self._cross_boundary(si, ray, medium, active, surface_si, surface_medium, at_surface)
         # -- surface direct lighting of the first non-null surface, through the camera transmittance
         L += T_cam * surface_direct(scene, model, surface_si, surface_medium, at_surface,
-                                    self.max_crossings if boundaries else 0)
+                                    self.max_crossings if boundaries else 0, self.loops_lights(ray.wavelengths))
         return L, mi.Bool(True), []
 
     def _add_segment_radiance(self, model, ray, t_end, medium, active, T_cam, L, sampler):
@@ -267,26 +293,42 @@ class AnalyticBase(mi.SamplingIntegrator):
         return passthrough
 
 
-def surface_direct(scene, model, si, medium, active, crossings):
+def surface_direct(scene, model, si, medium, active, crossings, loop: bool = False):
     """Direct lighting of a surface from every point/spot light: BSDF × intensity / r² × the
-    transmittance of the light -> surface leg (shadow ray through null boundaries)."""
+    transmittance of the light -> surface leg (shadow ray through null boundaries). ``loop``: one
+    symbolic loop over the lights, stacked (:func:`scene.stack_lights`; see
+    :meth:`AnalyticBase.loops_lights`), else one traced copy per light."""
     if not model.lights or not model.has_surfaces():
         return mi.Spectrum(0.0)
     ctx = mi.BSDFContext()
     bsdf = si.bsdf()
-    total = mi.Spectrum(0.0)
     width = dr.width(si.p)
+    if loop and len(model.lights) > 1:
+        stack = stack_lights(model.lights, si.wavelengths, as_spots=True)
+
+        def body(i, total):
+            return i + 1, total + _surface_light(scene, stack.gather(i), si, bsdf, ctx, medium, active, crossings)
+
+        return dr.while_loop((dr.zeros(mi.UInt32, width), dr.zeros(mi.Spectrum, width)),
+                             lambda i, total: i < len(model.lights), body, label="airlight surface lights")[1]
+    total = mi.Spectrum(0.0)
     for lm in model.lights:
-        # the light's geometry from the model (as Mitsuba's sample_direction computes it), not the
-        # emitter query: a width-1 pose broadcast once keeps reverse mode to one adjoint kernel
-        to_light = broadcast(lm.position(), width) - si.p
-        dist = dr.norm(to_light)
-        ok = active & (dist > 0)
-        wo = to_light / dr.select(ok, dist, 1.0)
-        spec = lm.intensity_fn(si.wavelengths, ok, width=width)(-wo) / dr.select(ok, dr.square(dist), 1.0)
-        f = bsdf.eval(ctx, si, si.to_local(wo), ok)
-        shadow = si.spawn_ray(wo)
-        m0 = dr.select(si.is_medium_transition(), si.target_medium(wo), medium)
-        tr = transmittance(scene, shadow, m0, dist * (1.0 - 1e-4), ok, crossings)
-        total += dr.select(ok, f * spec * tr, 0.0)
+        total += _surface_light(scene, lm.light_params(si.wavelengths, active, width), si, bsdf, ctx, medium,
+                                active, crossings)
     return total
+
+
+def _surface_light(scene, prm, si, bsdf, ctx, medium, active, crossings):
+    """One light's direct lighting of the surface at ``si`` (``prm``: its :class:`LightParams`, per
+    lane). The light's geometry comes from the model (as Mitsuba's sample_direction computes it), not
+    the emitter query: a width-1 pose broadcast once keeps reverse mode to one adjoint kernel."""
+    to_light = prm.p - si.p
+    dist = dr.norm(to_light)
+    ok = active & (dist > 0)
+    wo = to_light / dr.select(ok, dist, 1.0)
+    spec = prm.intensity(-wo) / dr.select(ok, dr.square(dist), 1.0)
+    f = bsdf.eval(ctx, si, si.to_local(wo), ok)
+    shadow = si.spawn_ray(wo)
+    m0 = dr.select(si.is_medium_transition(), si.target_medium(wo), medium)
+    tr = transmittance(scene, shadow, m0, dist * (1.0 - 1e-4), ok, crossings)
+    return dr.select(ok, f * spec * tr, 0.0)

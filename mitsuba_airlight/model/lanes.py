@@ -26,3 +26,25 @@ def compacted(mask):
     real = idx.numpy().tolist() if n else []
     pad = (real[:1] or [0]) * (MIN_LANES - n)
     return mi.UInt32(real + pad), mi.Bool([True] * n + [False] * (MIN_LANES - n)), n
+
+
+def gathered(tree, idx):
+    """``tree`` (nested lists/tuples of Dr.Jit arrays, Python values left as they are) with every array
+    read at ``idx``: stacked per-light values read back per lane."""
+    if isinstance(tree, (list, tuple)):
+        return type(tree)(gathered(x, idx) for x in tree)
+    if dr.is_array_v(tree):
+        return dr.gather(type(tree), tree, idx)
+    return tree
+
+
+def stacked(values):
+    """Width-1 arrays of one type as one array of ``len(values)`` entries, by a select chain: one lazy
+    expression, evaluated in one kernel (a scatter per entry launched a kernel each)."""
+    if len(values) == 1:
+        return type(values[0])(values[0])
+    lane = dr.arange(mi.UInt32, len(values))
+    out = values[0] + dr.zeros(type(values[0]), len(values))
+    for j, x in enumerate(values[1:], 1):
+        out = dr.select(lane == j, x, out)
+    return out

@@ -23,6 +23,7 @@ import mitsuba as mi
 import numpy as np
 
 from mitsuba_airlight.core import angular
+from mitsuba_airlight.model.lanes import stacked
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
 from mitsuba_airlight.core.geometry import Geometry
@@ -187,6 +188,13 @@ class LightModel:
         return (math.radians(float(_values(p["cutoff_angle"])[0])),
                 math.radians(float(_values(p["beam_width"])[0])))
 
+    def host_cone(self):
+        """(position, axis, cutoff in radians) as host floats; axis and cutoff None for a point light."""
+        p = _values(self.position())
+        if not self.is_spot:
+            return p, None, None
+        return p, _values(self.spot_axis()), self.spot_angles()[0]
+
     def validate(self) -> None:
         if self.is_spot:
             cutoff, beam = self.spot_angles()
@@ -201,21 +209,23 @@ class LightModel:
                 raise SceneError(f"airlight: spot light {self.name} is textured ({extra[0]}); only "
                                  f"untextured spot lights are supported analytically")
 
-    def intensity_fn(self, wavelengths, active=True, width: int = 1):
-        """``wl -> I(wl)``: the radiant intensity toward the unit direction ``wl`` (light -> x).
-
-        The spectrum comes from Mitsuba's own ``sample_direction`` once per ray (on the axis); the
-        angular factor is the spot's falloff in closed form (1 inside ``beam_width``, linear in angle
-        to 0 at ``cutoff_angle``: Mitsuba's, verified in tests/test_reference.py), so the fit nodes do
-        not each pay a full emitter query. ``width``: the ray count (see :func:`broadcast`)."""
+    def light_params(self, wavelengths, active=True, width: int = 1) -> "LightParams":
+        """The light's current parameters for a batch of ``width`` rays (:class:`LightParams`): the
+        intensity spectrum from Mitsuba's own ``sample_direction`` (on the axis), widened once
+        (:func:`broadcast`)."""
         p = self.position()
         if not self.is_spot:
-            I = broadcast(self.intensity_toward(p + mi.Vector3f(1, 0, 0), wavelengths, active, False), width)
-            return lambda wl: I
+            I = self.intensity_toward(p + mi.Vector3f(1, 0, 0), wavelengths, active, False)
+            return LightParams(broadcast(p, width), broadcast(I, width))
         axis = broadcast(self.spot_axis(), width)
         I0 = broadcast(self.intensity_toward(p + axis, wavelengths, active, False), width)
         cutoff, beam = self.spot_angles_opaque()
-        return lambda wl: I0 * angular.spot_falloff(dr.dot(wl, axis), cutoff, beam)
+        return LightParams(broadcast(p, width), I0, axis, cutoff, beam)
+
+    def intensity_fn(self, wavelengths, active=True, width: int = 1):
+        """``wl -> I(wl)``: the radiant intensity toward the unit direction ``wl`` (light -> x)
+        (:meth:`LightParams.intensity`). ``width``: the ray count (see :func:`broadcast`)."""
+        return self.light_params(wavelengths, active, width).intensity
 
     def intensity_toward(self, x, wavelengths, active=True, pose_grad: bool = True):
         """Radiant intensity (W/sr) of the light toward point x (falloff included).
@@ -236,8 +246,11 @@ class LightModel:
     def spot_angles_opaque(self):
         """(cutoff, beam) in radians as opaque arrays: every spot light then traces the same
         kernel (one compilation for all lights of a kind, see AirlightIntegrator)."""
-        cutoff, beam = self.spot_angles()
-        return dr.opaque(mi.Float, cutoff), dr.opaque(mi.Float, beam)
+        angles = self.spot_angles()
+        cached = self.__dict__.get("_opaque_angles")
+        if cached is None or cached[0] != angles:   # (creating them launches a kernel each)
+            cached = self.__dict__["_opaque_angles"] = (angles, tuple(dr.opaque(mi.Float, a) for a in angles))
+        return cached[1]
 
     @property
     def has_beam_edge(self) -> bool:
@@ -272,25 +285,91 @@ class LightModel:
     def spec(self, mm: "MediumModel", d, wavelengths, active=True, width: int = 1,
              degree: Optional[int] = None, reduced: bool = True, transmit=None, crossings=None) -> LightSpec:
         """This light in medium ``mm`` as the core's :class:`~mitsuba_airlight.core.light.LightSpec`
-        for a batch of ``width`` rays of direction ``d``: f = phase x intensity (Mitsuba's own
-        intensity on the axis, the spot falloff in closed form, the medium's phase through
-        :func:`phase_fn`), the spot's cones, and the fit plan decided here from the scene: the exact
-        closed form for an isotropic medium lit by a point light along paths inside the medium, else
-        ``degree``, ``reduced`` and the HG peak split for the medium's g. ``transmit``/``crossings``:
-        the light path's G and its kinks where the light reaches ``mm`` through other media
-        (:meth:`MediumModel.lit_through`)."""
-        p = broadcast(self.position(), width)
-        intensity = self.intensity_fn(wavelengths, active, width=width)
-        if mm.isotropic and not self.is_spot:
-            I = spectrum_channels(intensity(None))
-            f = lambda wl, cos: [x * angular.INV_FOURPI for x in I]  # noqa: E731
-            plan = FitPlan(exact=True) if transmit is None else FitPlan.of(None, degree, reduced)
-            return LightSpec(p, f, plan, transmit=transmit, crossings=crossings)
-        rho = phase_fn(mm.phase, d, wavelengths, active)
-        cutoff, beam = self.cones()
-        return LightSpec(p, lambda wl, cos: spectrum_channels(intensity(wl) * rho(-wl, cos)),
-                         FitPlan.of(mm.hg_g(), degree, reduced), g=mm.hg_g_array(), cutoff=cutoff, beam=beam,
-                         transmit=transmit, crossings=crossings)
+        for a batch of ``width`` rays of direction ``d`` (:func:`light_spec` of its
+        :meth:`light_params`)."""
+        return light_spec(self.light_params(wavelengths, active, width), self.has_beam_edge, mm, d,
+                          wavelengths, active, degree, reduced, transmit, crossings)
+
+
+@dataclass
+class LightParams:
+    """A point or spot light's parameters as arrays: what the kernel needs of one light, or of several
+    stacked (one light per entry, read back per ray by :meth:`gather`: the light loop of ``airlight``).
+
+    ``p``: position; ``I0``: the intensity spectrum (a spot's on its axis); a spot's ``axis`` (unit)
+    and its ``cutoff`` and ``beam`` half-angles in radians (None for a point light)."""
+    p: object
+    I0: object
+    axis: object = None
+    cutoff: object = None
+    beam: object = None
+
+    @property
+    def is_spot(self) -> bool:
+        return self.axis is not None
+
+    def fields(self) -> list:
+        return [x for x in (self.p, self.I0, self.axis, self.cutoff, self.beam) if x is not None]
+
+    def gather(self, idx) -> "LightParams":
+        """The entries ``idx`` (per lane) of stacked parameters."""
+        g = lambda x: None if x is None else dr.gather(type(x), x, idx)  # noqa: E731
+        return LightParams(g(self.p), g(self.I0), g(self.axis), g(self.cutoff), g(self.beam))
+
+    def intensity(self, wl):
+        """The radiant intensity toward the unit direction ``wl`` (light -> x): the spot's falloff in
+        closed form (1 inside ``beam``, linear in angle to 0 at ``cutoff``: Mitsuba's, verified in
+        tests/test_reference.py), so the fit nodes do not each pay a full emitter query."""
+        if not self.is_spot:
+            return self.I0
+        return self.I0 * angular.spot_falloff(dr.dot(wl, self.axis), self.cutoff, self.beam)
+
+    def cones(self, beam_edge: bool):
+        """The spot's (cutoff, beam) :class:`~mitsuba_airlight.core.light.Cone` (beam None without a
+        beam edge, both None for a point light)."""
+        if not self.is_spot:
+            return None, None
+        return (Cone(self.axis, dr.cos(self.cutoff)),
+                Cone(self.axis, dr.cos(self.beam)) if beam_edge else None)
+
+
+def stack_lights(lights, wavelengths, as_spots: bool = False) -> LightParams:
+    """The :class:`LightParams` of several lights of one kind stacked (one entry per light, evaluated
+    in one kernel; read back per ray with :meth:`LightParams.gather`). ``as_spots``: point lights
+    enter as spots whose cone and beam are the whole sphere (falloff 1): a stack of any lights."""
+    prms = [lm.light_params(wavelengths) for lm in lights]
+    if as_spots:
+        whole = dr.opaque(mi.Float, math.pi)
+        prms = [q if q.is_spot else LightParams(q.p, q.I0, mi.Vector3f(0, 0, 1), whole, whole) for q in prms]
+    elif len({q.is_spot for q in prms}) > 1:
+        raise ValueError("stack_lights: point and spot lights mixed (as_spots=False)")
+    names = ("p", "I0", "axis", "cutoff", "beam")
+    vals = {k: [getattr(q, k) for q in prms] for k in names}
+    out = LightParams(*(None if vals[k][0] is None else stacked(vals[k]) for k in names))
+    dr.eval(out.fields())
+    return out
+
+
+def light_spec(prm: LightParams, beam_edge: bool, mm: "MediumModel", d, wavelengths, active=True,
+               degree: Optional[int] = None, reduced: bool = True, transmit=None, crossings=None) -> LightSpec:
+    """A light of parameters ``prm`` in medium ``mm`` as the core's :class:`LightSpec` for rays of
+    direction ``d``: f = phase x intensity (:meth:`LightParams.intensity`, the medium's phase through
+    :func:`phase_fn`), the spot's cones (``beam_edge``: its falloff has a beam edge), and the fit plan
+    decided here from the scene: the exact closed form for an isotropic medium lit by a point light
+    along paths inside the medium, else ``degree``, ``reduced`` and the HG peak split for the medium's
+    g. ``transmit``/``crossings``: the light path's G and its kinks where the light reaches ``mm``
+    through other media (:meth:`MediumModel.lit_through`)."""
+    if mm.isotropic and not prm.is_spot:
+        I = spectrum_channels(prm.I0)
+        f = lambda wl, cos: [x * angular.INV_FOURPI for x in I]  # noqa: E731
+        plan = FitPlan(exact=True) if transmit is None else FitPlan.of(None, degree, reduced)
+        return LightSpec(prm.p, f, plan, transmit=transmit, crossings=crossings)
+    rho = phase_fn(mm.phase, d, wavelengths, active)
+    cutoff, beam = prm.cones(beam_edge)
+    return LightSpec(prm.p, lambda wl, cos: spectrum_channels(prm.intensity(wl) * rho(-wl, cos)),
+                     FitPlan.of(mm.hg_g(), degree, reduced), g=mm.hg_g_array(), cutoff=cutoff, beam=beam,
+                     transmit=transmit, crossings=crossings)
+
 
 def phase_fn(phase, d, wavelengths, active=True):
     """``(to_light, cos) -> value`` of a phase function for light arriving from ``to_light`` and
@@ -306,6 +385,12 @@ def phase_fn(phase, d, wavelengths, active=True):
         g = broadcast(mi.Float(mi.traverse(phase)["g"]), dr.width(d))
         return lambda to_light, cos: angular.hg(cos, g)
     return lambda to_light, cos: phase_value(phase, d, d + to_light, to_light, wavelengths, active)
+
+
+def tracks_gradients(params) -> bool:
+    """Whether any parameter of ``params`` (``mi.traverse`` of a plugin or scene) has gradients enabled:
+    false inside the primal pass of ``mi.render`` (which suspends them)."""
+    return any(dr.grad_enabled(v) for _, v in params.items() if dr.is_array_v(v))
 
 
 def _value_range(a) -> str:
@@ -507,6 +592,23 @@ class SceneModel:
         if exact not in cache:
             cache[exact] = Occluders.of(self.scene, exact)
         return cache[exact]
+
+    def host_cones(self) -> list:
+        """:meth:`LightModel.host_cone` of every light, read in one batch (two kernels, not two per
+        light)."""
+        if not self.lights:
+            return []
+        ps = np.array(stacked([lm.position() for lm in self.lights]), dtype=float).reshape(3, -1)
+        spots = [lm for lm in self.lights if lm.is_spot]
+        axes = np.array(stacked([lm.spot_axis() for lm in spots]), dtype=float).reshape(3, -1) if spots else None
+        out, k = [], 0
+        for j, lm in enumerate(self.lights):
+            if lm.is_spot:
+                out.append((ps[:, j], axes[:, k], lm.spot_angles()[0]))
+                k += 1
+            else:
+                out.append((ps[:, j], None, None))
+        return out
 
     def has_surfaces(self) -> bool:
         return any(not _is_null_bsdf(sh.bsdf()) for sh in self.scene.shapes())

@@ -84,6 +84,16 @@ class ConvexShape:
     sphere: tuple = None
     shape: object = None
 
+    def covering_balls(self):
+        """Balls (centres ``(n, 3)``, radii ``(n,)``, host floats) whose union holds the shape's surface
+        (a ball per face; the sphere itself): a segment from the light to a lit point that meets the
+        shape meets its surface, so a light's cone that misses every ball misses its shadow."""
+        if self.kind == "sphere":
+            return np.array([self.sphere[0]], dtype=float), np.array([float(self.sphere[1])])
+        balls = [(np.array(f.centroid), max(float(np.linalg.norm(np.array(v) - f.centroid)) for v in f.verts))
+                 for f in self.faces]
+        return np.array([b[0] for b in balls]), np.array([b[1] for b in balls])
+
     def setup(self, p):
         """What depends on the light at ``p`` alone (width 1 for one light: evaluated once per light,
         before the per-ray kernel): per face its use (turned toward the light, for a closed shape;

@@ -51,11 +51,12 @@ from dataclasses import dataclass, field
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from mitsuba_airlight.core.geometry import Geometry
 from mitsuba_airlight.errors import SceneError
 from mitsuba_airlight.model import shadow_volumes
-from mitsuba_airlight.model.lanes import compacted
+from mitsuba_airlight.model.lanes import compacted, stacked
 
 #: the segment's end points are tested this fraction of the angle range inside the segment: a segment
 #: ending on a surface would otherwise test visibility from the surface itself
@@ -95,6 +96,7 @@ class Occluders:
     names: list = field(default_factory=list)
     convex: list = field(default_factory=list)
     sampled: object = None
+    rest: list = field(default_factory=list)
 
     @staticmethod
     def of(scene, exact: bool = True) -> "Occluders":
@@ -115,7 +117,7 @@ class Occluders:
         for s in rest:
             box.expand(s.bbox())
         return Occluders(_scene_of(shapes), tuple(box.min), tuple(box.max), [s.id() for s in shapes],
-                         convex, _scene_of(rest) if rest else None)
+                         convex, _scene_of(rest) if rest else None, rest)
 
     @property
     def any(self) -> bool:
@@ -134,7 +136,36 @@ class Occluders:
             now += pieces
         if now == self.convex:
             return self
-        return Occluders(self.scene, self.bbox_min, self.bbox_max, self.names, now, self.sampled)
+        return Occluders(self.scene, self.bbox_min, self.bbox_max, self.names, now, self.sampled, self.rest)
+
+    def rest_balls(self) -> list:
+        """:func:`covering_balls` of the sampled occluders, as they are now."""
+        return covering_balls(self.rest)
+
+    def for_light(self, p, axis=None, cutoff=None, rest_balls=None) -> "Occluders":
+        """The occluders that can shadow light from ``p`` (host floats) within its cone (unit ``axis``,
+        half-angle ``cutoff`` in radians; None: a point light, every occluder): an occluder whose
+        surface lies outside the cone only meets rays from ``p`` that light nothing, so it shadows
+        no lit fog (exact; the street's poles stand outside every lamp's cone). The kept sampled
+        shapes stay in the full sampled scene (no new Mitsuba scene per light), with the bounding
+        box narrowed to them; none kept: ``sampled`` None, no visibility query. ``rest_balls``:
+        :meth:`rest_balls`, read once for all lights."""
+        if axis is None or not self.any:
+            return self
+        p, axis = np.asarray(p, dtype=float), np.asarray(axis, dtype=float)
+        convex = [c for c in self.convex if balls_meet_cone(*c.covering_balls(), p, axis, cutoff)]
+        box = mi.ScalarBoundingBox3f()
+        kept = 0
+        for s, balls in zip(self.rest, self.rest_balls() if rest_balls is None else rest_balls):
+            if balls_meet_cone(*balls, p, axis, cutoff):
+                box.expand(s.bbox())
+                kept += 1
+        if not convex and not kept:
+            return Occluders()
+        if len(convex) == len(self.convex) and kept == len(self.rest):
+            return self
+        return Occluders(self.scene, tuple(box.min), tuple(box.max), self.names, convex,
+                         self.sampled if kept else None, self.rest)
 
     def may_shadow(self, p, a, b):
         """Per ray: whether the sampled occluders' bounding box overlaps the bounding box of the
@@ -158,6 +189,65 @@ class Occluders:
         ray = mi.Ray3f(p, to / dr.maximum(dist, 1e-30))
         ray.maxt = dist * (1.0 - SHADOW_INSET)
         return ~(scene or self.scene).ray_test(ray, mi.Bool(active) & (dist > 0))
+
+
+#: margin (radians) of the cone test of :meth:`Occluders.for_light`: far above float32 rounding of the
+#: host geometry (~1e-7), far below any cone a user would tell apart from the next
+CONE_MARGIN = 1e-4
+#: balls per cylinder axis in :func:`covering_balls`: a 6.7 m pole of radius 0.1 is covered by balls
+#: of radius 0.103 (the street's poles, 1.1 m from their lamps, are then seen 31 deg off the lamp
+#: axis instead of the 22 deg that one bounding ball gives, against the 25 deg cutoff)
+AXIS_BALLS = 128
+
+
+def covering_balls(shapes) -> list:
+    """Per shape, balls (centres ``(n, 3)``, radii ``(n,)``, host floats) whose union holds its
+    surface: a triangle each for a mesh, a chain along the axis for a cylinder, a sphere itself, a
+    disk's bounding ball; any other shape's bounding box ball. The analytic shapes' transforms are
+    read in one batch (a Matrix4f read alone launches a kernel: one per shape and light made the
+    street's frame 1.2k launches)."""
+    analytic = [s for s in shapes if not s.is_mesh() and s.class_name() in ("Cylinder", "Disk", "Sphere")]
+    mats = {}
+    if analytic:
+        both = np.array(stacked([mi.traverse(s)["to_world"].matrix for s in analytic]), dtype=float)
+        mats = {id(s): both[..., j] if both.ndim == 3 else both for j, s in enumerate(analytic)}
+    return [_balls_of(s, mats.get(id(s))) for s in shapes]
+
+
+def _balls_of(shape, m):
+    name = shape.class_name()
+    if shape.is_mesh():
+        v = np.array(shape.vertex_positions_buffer(), dtype=float).reshape(-1, 3)
+        tri = v[np.array(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)]
+        c = tri.mean(axis=1)
+        return c, np.max(np.linalg.norm(tri - c[:, None, :], axis=2), axis=1)
+    if m is not None:
+        o = m[:3, 3]
+        radius = float(max(np.linalg.norm(m[:3, 0]), np.linalg.norm(m[:3, 1])))
+        if name == "Cylinder":
+            axis = m[:3, 2]
+            u = (np.arange(AXIS_BALLS) + 0.5) / AXIS_BALLS
+            half = 0.5 * float(np.linalg.norm(axis)) / AXIS_BALLS
+            return o + u[:, None] * axis, np.full(AXIS_BALLS, math.hypot(half, radius))
+        if name == "Sphere":
+            radius = float(np.max(np.linalg.norm(m[:3, :3], axis=0)))
+        return o[None, :], np.array([radius])
+    b = shape.bbox()
+    lo, hi = np.array(b.min, dtype=float), np.array(b.max, dtype=float)
+    return (0.5 * (lo + hi))[None, :], np.array([0.5 * float(np.linalg.norm(hi - lo))])
+
+
+def balls_meet_cone(c, r, p, axis, cutoff) -> bool:
+    """Whether any ball (centres ``c``, radii ``r``) meets the cone from ``p`` about ``axis`` of
+    half-angle ``cutoff`` (widened by :data:`CONE_MARGIN`): the directions from ``p`` into a ball
+    are a cap of angular radius asin(r / |c - p|) about ``c - p``."""
+    v = np.asarray(c, dtype=float).reshape(-1, 3) - p
+    dist = np.linalg.norm(v, axis=1)
+    r = np.asarray(r, dtype=float)
+    if np.any(dist <= r):
+        return True
+    angle = np.arccos(np.clip(v @ axis / dist, -1.0, 1.0))
+    return bool(np.any(angle - np.arcsin(r / dist) <= cutoff + CONE_MARGIN))
 
 
 def _scene_of(shapes):

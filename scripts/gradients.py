@@ -3,7 +3,9 @@
 
     python scripts/gradients.py [SCENE] [--res 256] [--spp 1] [--repeats 5] [-o out/gradients] [--force]
 
-Measures (median of ``--repeats`` after one untimed, compiling warm-up each):
+Measures (medians of ``--repeats`` rounds after one compiling warm-up call each, reported apart;
+the phases are interleaved round by round and every ratio is the median of the per-round ratios to
+that round's primal, so load from other jobs on the machine moves both sides of a ratio alike):
 
 * ``primal``: ``mi.render(scene)`` (no gradients);
 * ``reverse``: ``mi.render(scene, params)`` + ``dr.backward`` of an L2 loss against a target (the
@@ -96,37 +98,66 @@ def main(argv=None) -> int:
     print(f"scene {args.scene}, {w}x{h}, {args.spp} spp, airlight; differentiating: "
           + ", ".join(f"{n} ({k})" for n, k in keys.items()), file=sys.stderr)
 
-    def timed(fn, label):
-        dr.sync_thread()
-        dr.detail.malloc_clear_statistics()
-        t0 = time.perf_counter()
-        fn()
-        warm = time.perf_counter() - t0
-        ts = []
-        for _ in range(args.repeats):
+    phases = {}
+
+    def phase(key, label, fn):
+        phases[key] = (label, fn)
+
+    def measure():
+        """One compiling warm-up call per phase (in order), then ``--repeats`` rounds, each calling
+        every phase once; a phase's Dr.Jit peak is the largest watermark over its calls."""
+        res = {}
+        for key, (label, fn) in phases.items():
+            dr.sync_thread()
+            dr.detail.malloc_clear_statistics()
             t0 = time.perf_counter()
             fn()
-            ts.append(time.perf_counter() - t0)
-        peak = dr.detail.malloc_watermark(backend) / 2 ** 20
-        med = float(np.median(ts))
-        print(f"  {label:18s} median {med * 1e3:9.1f} ms  (warm-up {warm:7.2f} s, "
-              f"Dr.Jit peak {peak:8.1f} MiB, process peak RSS {_maxrss_mb():8.1f} MiB)", file=sys.stderr)
-        return {"median_s": med, "times_s": ts, "warmup_s": warm, "drjit_peak_mib": peak,
-                "process_peak_rss_mib": _maxrss_mb()}
+            res[key] = {"warmup_s": time.perf_counter() - t0, "times_s": [],
+                        "drjit_peak_mib": dr.detail.malloc_watermark(backend) / 2 ** 20}
+        for _ in range(args.repeats):
+            for key, (label, fn) in phases.items():
+                dr.sync_thread()
+                dr.detail.malloc_clear_statistics()
+                t0 = time.perf_counter()
+                fn()
+                res[key]["times_s"].append(time.perf_counter() - t0)
+                res[key]["drjit_peak_mib"] = max(res[key]["drjit_peak_mib"],
+                                                 dr.detail.malloc_watermark(backend) / 2 ** 20)
+        primal_ts = np.array(res["primal"]["times_s"])
+        for key, (label, fn) in phases.items():
+            r = res[key]
+            r["median_s"] = float(np.median(r["times_s"]))
+            r["process_peak_rss_mib"] = _maxrss_mb()
+            if key != "primal":
+                r["ratio_to_primal"] = float(np.median(np.array(r["times_s"]) / primal_ts))
+            if getattr(fn, "backward_s", None):
+                bw = np.array(fn.backward_s[1:])          # the warm-up call's left out
+                r["backward_only_median_s"] = float(np.median(bw))
+                r["backward_only_ratio_to_primal"] = float(np.median(bw / primal_ts))
+            print(f"  {label:22s} median {r['median_s'] * 1e3:9.1f} ms  {r.get('ratio_to_primal', 1.0):5.2f}x "
+                  f"(compiling first call {r['warmup_s']:7.2f} s, Dr.Jit peak {r['drjit_peak_mib']:8.1f} MiB)",
+                  file=sys.stderr)
+        return res
 
     rss0 = _rss_mb()
 
     def primal():
         img = mi.render(scene, spp=args.spp)
         dr.eval(img)
+        primal.img = img
         return img
+
+    def target():
+        # the primal image scaled by 0.9 (made from the first primal call, once)
+        if not hasattr(target, "v"):
+            target.v = mi.TensorXf(np.asarray(primal.img) * 0.9)
+        return target.v
 
     res = {"scene": args.scene, "resolution": [w, h], "spp": args.spp, "repeats": args.repeats,
            "parameters": keys, "rss_after_load_mib": rss0,
            "not_differentiable": {k: "plain float in Mitsuba 3.9.1" for k in scale_keys},
            "cpu_threads": dr.thread_count()}
-    res["primal"] = timed(primal, "primal")
-    target = mi.TensorXf(np.asarray(primal()) * 0.9)
+    phase("primal", "primal", primal)
 
     def reverse(which):
         def run():
@@ -136,7 +167,7 @@ def main(argv=None) -> int:
             img = mi.render(scene, params, spp=args.spp)
             dr.eval(img)
             t_b = time.perf_counter()
-            loss = dr.mean(dr.square(img - target), axis=None)
+            loss = dr.mean(dr.square(img - target()), axis=None)
             dr.backward(loss)
             grads = [dr.grad(params[k]) for k in which]
             dr.eval(grads)
@@ -148,22 +179,15 @@ def main(argv=None) -> int:
         run.backward_s = []
         return run
 
-    def backward_part(run, r):
-        # the dr.backward part alone (the primal image of mi.render excluded), same repeats
-        r["backward_only_median_s"] = float(np.median(run.backward_s[1:]))
-        return r
-
     run_all = reverse(list(keys.values()))
-    res["reverse_all"] = backward_part(run_all, timed(run_all, "reverse (all)"))
-    res["reverse_all"]["gradients"] = run_all.grads
+    phase("reverse_all", "reverse (all)", run_all)
     run_st = reverse([st_key])
-    res["reverse_sigma_t"] = backward_part(run_st, timed(run_st, "reverse (sigma_t)"))
-    # the light position is read by Mitsuba's own emitter code (sample_direction) as a width-1
-    # value, whose reverse-mode adjoint is one reduction kernel per coordinate: reported apart
+    phase("reverse_sigma_t", "reverse (sigma_t)", run_st)
+    # all but the light position (a point light's width-1 position, read by Mitsuba's emitter
+    # code too): reported apart
     no_pos = [k for n, k in keys.items() if not n.startswith("position") and not k.endswith(".position")]
     if len(no_pos) != len(keys):
-        run_np = reverse(no_pos)
-        res["reverse_no_position"] = backward_part(run_np, timed(run_np, "reverse (no position)"))
+        phase("reverse_no_position", "reverse (no position)", reverse(no_pos))
 
     grad_img = {}
 
@@ -182,12 +206,9 @@ def main(argv=None) -> int:
         params.update()
         grad_img["v"] = g
 
-    res["forward_sigma_t"] = timed(forward, "forward (sigma_t)")
-    for k in [k for k in ("reverse_all", "reverse_no_position", "reverse_sigma_t", "forward_sigma_t")
-              if k in res]:
-        res[k]["ratio_to_primal"] = res[k]["median_s"] / res["primal"]["median_s"]
-        if "backward_only_median_s" in res[k]:
-            res[k]["backward_only_ratio_to_primal"] = res[k]["backward_only_median_s"] / res["primal"]["median_s"]
+    phase("forward_sigma_t", "forward (sigma_t)", forward)
+    res.update(measure())
+    res["reverse_all"]["gradients"] = run_all.grads
 
     gimg = np.asarray(grad_img["v"], dtype=np.float32)
     st = float(np.asarray(params[st_key]).ravel()[0])
@@ -220,8 +241,8 @@ def main(argv=None) -> int:
     write_json(files["json"], res, force=args.force, create_dirs=True)
 
     print(f"\n| phase ({w}x{h}, {args.spp} spp) | median | × primal | of which dr.backward (× primal) "
-          "| Dr.Jit peak | process peak RSS |")
-    print("|---|---|---|---|---|---|")
+          "| first call (compiling) | Dr.Jit peak | process peak RSS |")
+    print("|---|---|---|---|---|---|---|")
     rows = (("primal", "primal render"), ("reverse_all", "reverse, all parameters"),
             ("reverse_no_position", "reverse, all but the light position"),
             ("reverse_sigma_t", "reverse, sigma_t only"), ("forward_sigma_t", "forward, sigma_t"))
@@ -230,8 +251,8 @@ def main(argv=None) -> int:
         ratio = r.get("ratio_to_primal", 1.0)
         bw = (f"{r['backward_only_median_s'] * 1e3:.1f} ms ({r['backward_only_ratio_to_primal']:.2f})"
               if "backward_only_median_s" in r else "")
-        print(f"| {label} | {r['median_s'] * 1e3:.1f} ms | {ratio:.2f} | {bw} | {r['drjit_peak_mib']:.0f} MiB | "
-              f"{r['process_peak_rss_mib']:.0f} MiB |")
+        print(f"| {label} | {r['median_s'] * 1e3:.1f} ms | {ratio:.2f} | {bw} | {r['warmup_s']:.2f} s | "
+              f"{r['drjit_peak_mib']:.0f} MiB | {r['process_peak_rss_mib']:.0f} MiB |")
     print(f"\nwrote {files['png']}, {files['exr']}, {files['json']}", file=sys.stderr)
     return 0
 

@@ -449,3 +449,77 @@ def test_own_derivative_passes_match_mitsuba_default(rfilter):
     fa, fb = got["own"][1], got["mitsuba"][1]
     assert np.abs(fb).max() > 0
     np.testing.assert_allclose(fa, fb, rtol=2e-5, atol=2e-6 * np.abs(fb).max())
+
+
+# ---------------------------------------------------------------------------------------------
+# the reverse pass's kernels (issue 15): one adjoint kernel, no reduction per use of a parameter
+# ---------------------------------------------------------------------------------------------
+def _backward_kernels(scene, params, keys, n_rays):
+    """The kernels ``dr.backward`` launches (Dr.Jit kernel history, second call: cached), as
+    (operation counts of the JIT kernels over >= n_rays lanes, the reductions over n_rays lanes: one
+    per camera sample, as an arithmetic broadcast's adjoint makes them; the film's adjoint reduces
+    over pixels x channels), and the gradients."""
+    rng = np.random.default_rng(5)
+    w, h = scene.sensors()[0].film().size()
+    W = mi.TensorXf(rng.uniform(0.0, 1.0, (h, w, 3)).astype(np.float32))
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        for _ in range(2):
+            for k in keys:
+                dr.enable_grad(params[k])
+            params.update()
+            img = mi.render(scene, params, spp=1)
+            loss = dr.sum(img * W, axis=None)
+            dr.eval(loss)
+            dr.sync_thread()
+            dr.kernel_history()
+            dr.backward(loss)
+            grads = [dr.grad(params[k]) for k in keys]
+            dr.eval(grads)
+            dr.sync_thread()
+            hist = dr.kernel_history()
+            for k in keys:
+                dr.disable_grad(params[k])
+            params.update()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    jit = [e["operation_count"] for e in hist if e["type"] == dr.KernelType.JIT and e["size"] >= n_rays]
+    reductions = [e for e in hist if e["type"] == dr.KernelType.BlockReduce and e["size"] == n_rays]
+    return jit, reductions, [np.asarray(g, dtype=float).ravel() for g in grads]
+
+
+def _halo(res=RES):
+    """scenes/hg_halo.xml (camera in the fog, HG g = 0.9, a point light; no surfaces) at res x res."""
+    from pathlib import Path
+    from mitsuba_airlight.tools.render import load_scene
+    return load_scene(Path(__file__).resolve().parent.parent / "scenes" / "hg_halo.xml", spp=1, res=(res, res))
+
+
+def test_reverse_pass_is_one_adjoint_kernel():
+    """Width-1 parameters widened by scene.broadcast (HG g, the light's intensity and position):
+    their gathers' adjoints are scatter-adds into stand-in leaves (``broadcast.deferred``), so the
+    radiance's adjoint is one kernel, not one per place where the traversal met a width-1 value
+    derived from a parameter (which split it, each part recomputing the radiance); the gradients
+    are those of a plain traversal (tests above: reverse = forward, own passes = Mitsuba's)."""
+    from mitsuba_airlight.model.scene import broadcast
+    scene = _halo()
+    params = mi.traverse(scene)
+    keys = [KEYS[k] for k in ("g", "intensity", "position")]
+    jit, reductions, grads = _backward_kernels(scene, params, keys, RES * RES)
+    assert not reductions, f"{len(reductions)} reductions over the ray width in dr.backward"
+    big = [n for n in jit if n > 2000]      # the film's adjoint kernels have < 1000 operations
+    assert len(big) == 1, f"the adjoint took {len(big)} kernels of {big} operations"
+    assert all(np.all(np.isfinite(g)) and np.any(g != 0) for g in grads)
+    assert broadcast.deferred is None       # (only set while render_backward traces the radiance)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 15: airlight.segment_radiance uses the width-1 sigma_s/sigma_t "
+                   "of a direct get_scattering_coefficients call (commit 49b0765) without scene.broadcast: "
+                   "one reduction kernel per use in reverse mode (hg_halo 256x256: ~90 kernels, 20-70x the "
+                   "primal; spot scenes abort in Dr.Jit)")
+def test_reverse_pass_medium_coefficients_not_reduced_per_use():
+    scene = _halo()
+    params = mi.traverse(scene)
+    keys = [KEYS[k] for k in ("sigma_t", "albedo")]
+    jit, reductions, grads = _backward_kernels(scene, params, keys, RES * RES)
+    assert not reductions, f"{len(reductions)} reductions over the ray width in dr.backward"

@@ -196,12 +196,33 @@ class AnalyticBase(mi.SamplingIntegrator):
                 dr.traverse(dr.ADMode.Backward)
                 adjoint = dr.grad(stand_in) * weight
                 dr.eval(adjoint)
-                L, _, _ = self.sample(scene, sampler, ray, sensor.get_medium())
-                dr.set_grad(L, adjoint)
-                dr.enqueue(dr.ADMode.Backward, L)
-                dr.traverse(dr.ADMode.Backward)
+                self._backward_radiance(scene, sampler, ray, sensor.get_medium(), adjoint)
             del ray, weight, pos, sampler
             dr.eval()
+
+    def _backward_radiance(self, scene, sampler, ray, medium, adjoint):
+        """Propagate ``adjoint`` (d loss / d L per camera sample) to the scene parameters through
+        the radiance, in one adjoint kernel. The width-1 values that :func:`broadcast` widens are
+        cut from the wide graph while it is traced (each gather reads a fresh leaf, see
+        ``broadcast.deferred``); the main traversal then ends at those leaves without evaluating
+        anything mid-way, and a second traversal hands their gradients on to the values they stand
+        for (width-1 work). Edges are kept through the first traversal: a value that the wide graph
+        also reaches directly is passed again by the second."""
+        broadcast.deferred = deferred = []
+        try:
+            L, _, _ = self.sample(scene, sampler, ray, medium)
+        finally:
+            broadcast.deferred = None
+        dr.set_grad(L, adjoint)
+        dr.enqueue(dr.ADMode.Backward, L)
+        dr.traverse(dr.ADMode.Backward, dr.ADFlag.ClearVertices if deferred else dr.ADFlag.Default)
+        del L
+        if deferred:
+            for x, leaf in deferred:
+                dr.accum_grad(x, dr.grad(leaf))
+            for x, _ in deferred:
+                dr.enqueue(dr.ADMode.Backward, x)
+            dr.traverse(dr.ADMode.Backward)
 
     def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active, sampler):  # pragma: no cover
         raise NotImplementedError

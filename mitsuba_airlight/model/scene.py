@@ -406,7 +406,15 @@ def broadcast(x, width: int):
     """``x`` widened to ``width`` lanes once. A width-1 value (a scene parameter) used at many
     quadrature nodes is broadcast at each use; in reverse mode Dr.Jit turns every such broadcast
     into its own reduction kernels (measured: ~700 kernels and 10x the time of one backward pass
-    on hg_halo, docs/gradients.md)."""
+    on hg_halo, docs/gradients.md).
+
+    Inside a reverse-mode derivative pass (``broadcast.deferred`` is a list, set by
+    ``AnalyticBase.render_backward``) the gather reads a fresh AD leaf holding ``x``'s value and
+    ``(x, leaf)`` is recorded: the pass hands ``leaf``'s gradient on to ``x`` after the main
+    traversal. Otherwise the traversal would reach ``x`` (a width-1 value derived from a parameter,
+    e.g. a spot's position from its ``to_world``) while wide adjoints were still pending, read the
+    scatter-add's result there, and split the adjoint into several kernels, each recomputing the
+    radiance (measured: two kernels of 27k and 40k operations instead of one on hg_halo)."""
     if width <= 1 or dr.width(x) == width:
         return x
     if dr.grad_enabled(x):
@@ -414,8 +422,16 @@ def broadcast(x, width: int):
         # components of a Color3f/Point3f parameter share one adjoint kernel; an arithmetic
         # broadcast's adjoint is a reduction evaluated on the spot, one kernel (and one
         # re-computation of the whole radiance) per component
+        if broadcast.deferred is not None:
+            leaf = type(x)(dr.detach(x))
+            dr.enable_grad(leaf)
+            broadcast.deferred.append((x, leaf))
+            x = leaf
         return dr.gather(type(x), x, dr.zeros(mi.UInt32, width))
     return x + dr.zeros(type(x), width)
+
+
+broadcast.deferred = None
 
 
 def phase_value(phase, d, x, to_light, wavelengths, active=True):

@@ -7,8 +7,9 @@ interval ends found by float64 bisection on that test.
 Checked: interval ends within END_TOL of the distance for rotated, non-uniformly scaled boxes, a
 rectangle lit from either side and a sphere; a light inside a closed box or a ball (segments outside
 fully shadowed, inside never); which shapes are recognized (boxes merged by Mitsuba into one mesh and
-touching each other come apart as separate convex pieces; a non-convex mesh, an ellipsoid, a disk and
-a cylinder go to sampled visibility); the gaps between overlapping, nested, touching and empty shadows
+touching each other come apart as separate convex pieces; a non-convex mesh, an ellipsoid and a disk
+go to sampled visibility, a cylinder (an open tube) is exact for lights beside it and sampled for
+lights that see into it, in the tube case against a float64 segment test of the open tube); the gaps between overlapping, nested, touching and empty shadows
 against a numpy set difference; an occluder moved through params.update() moves its shadow.
 """
 from __future__ import annotations
@@ -85,10 +86,13 @@ def theta(o, d, t):
 
 def reference_interval(o, d, t_b, hit, m=2001):
     """float64: (lo, hi) of the ray's shadow (one interval: the shadow of a convex body is convex),
-    or None; ends bisected to 1e-13 on the segment test. Points uniform in t on a bounded segment,
+    or None; ends bisected to 1e-13 on the segment test. Points uniform in t on a bounded segment
+    (plus 60 within 1e-2 .. 1e-6 of its end),
     uniform in atan(t) on an unbounded one (out to ~2500 distances; the end at infinity tested at 1e6)."""
     u = (np.arange(m) + 0.5) / m
     ts = u * t_b if np.isfinite(t_b) else np.tan(0.5 * np.pi * u) * (1.0 + np.linalg.norm(o - P))
+    if np.isfinite(t_b):     # and densely before a bounded end: a ray grazing the surface it ends on
+        ts = np.unique(np.r_[ts, t_b * (1.0 - np.logspace(-2, -6, 60))])   # has a shadow sliver there
     inside = hit(o + ts[:, None] * d, P)
     if not inside.any():
         return None
@@ -182,6 +186,59 @@ def test_sphere_shadow_matches_float64():
     check_against_float64({"type": "sphere", "center": c.tolist(), "radius": r}, sphere_hit(c, r), c, 3)
 
 
+TUBE = dict(p0=np.array([1.5, -1.0, 0.2]), p1=np.array([0.9, 6.0, -0.6]), r=0.45)
+
+
+def tube_hit(p0, p1, r):
+    """float64: does the segment x -> p meet the open tube (the side of the cylinder p0 -> p1 of radius
+    r, no caps)? Where the segment crosses the infinite cylinder's surface, inside the length."""
+    axis = p1 - p0
+    length = np.linalg.norm(axis)
+    a = axis / length
+
+    def hit(x, p):
+        v = p - x
+        w = x - p0
+        wp, vp = w - np.outer(w @ a, a), v - np.outer(v @ a, a)
+        A, B, C = (vp * vp).sum(1), (wp * vp).sum(1), (wp * wp).sum(1) - r * r
+        disc = B * B - A * C
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        out = np.zeros(len(x), bool)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for s_ in ((-B - sq) / A, (-B + sq) / A):
+                z = w @ a + s_ * (v @ a)
+                out |= (disc >= 0) & (A > 0) & (s_ >= 0) & (s_ <= 1) & (z >= 0) & (z <= length)
+        return out
+    return hit
+
+
+def tube_dict():
+    return {"type": "cylinder", "p0": TUBE["p0"].tolist(), "p1": TUBE["p1"].tolist(), "radius": TUBE["r"],
+            "bsdf": {"type": "diffuse"}}
+
+
+def test_tube_shadow_matches_float64_for_a_light_beside_it():
+    _, shape = one_shape(tube_dict())
+    assert sv.convex_of(shape)[0].sees_tube_whole(P)
+    check_against_float64(tube_dict(), tube_hit(TUBE["p0"], TUBE["p1"], TUBE["r"]),
+                          0.5 * (TUBE["p0"] + TUBE["p1"]), 4)
+
+
+def test_tube_goes_to_sampled_visibility_for_a_light_that_sees_into_it():
+    """A light beyond an open end, or inside the infinite cylinder: light passes through the tube, which
+    the solid's shadow would not let through; those lights keep sampled visibility for it."""
+    scene = mi.load_dict({"type": "scene", "t": tube_dict()})
+    occ = shadows.Occluders.of(scene)
+    assert occ.convex == [] and occ.sampled is not None       # per light: Occluders.for_light
+    beside = occ.for_light(P)
+    assert [c.kind for c in beside.convex] == ["tube"] and beside.sampled is None
+    a = (TUBE["p1"] - TUBE["p0"]) / np.linalg.norm(TUBE["p1"] - TUBE["p0"])
+    for p in (TUBE["p1"] + 2.0 * a + np.array([0.3, 0.0, 0.0]),         # beyond the top end
+              TUBE["p0"] + 0.5 * (TUBE["p1"] - TUBE["p0"]) + 0.1 * np.cross(a, [1.0, 0, 0])):   # inside
+        there = occ.for_light(p)
+        assert there.convex == [] and there.sampled is not None, p
+
+
 @pytest.mark.parametrize("kind", ["box", "sphere"])
 def test_light_inside_a_closed_shape_shadows_everything_outside_and_nothing_inside(kind):
     """A light inside a closed box / ball: segments outside the shape are shadowed whole, segments
@@ -216,7 +273,7 @@ def test_which_shapes_are_convex():
     """Boxes that share a BSDF are merged by Mitsuba into one mesh; those that touch (an edge in common,
     as the bars of a window frame) still come apart as separate closed pieces, and so do overlapping
     ones (the shadow of a union is the union of the shadows). A rectangle is planar; an ellipsoid, a
-    disk and a cylinder are not handled in closed form, so Occluders leaves them to sampled visibility
+    disk and an elliptic cylinder are not handled in closed form, so Occluders leaves them to sampled visibility
     (as it does a merged mesh in which some piece is not convex: boxes sharing a whole face)."""
     bsdf = {"type": "diffuse", "id": "wood"}
     merged = mi.load_dict({"type": "scene", "wood": bsdf,
@@ -230,9 +287,12 @@ def test_which_shapes_are_convex():
     assert all(len(p.faces) == 6 for p in pieces)
     _, rect = one_shape({"type": "rectangle"})
     assert [p.kind for p in sv.convex_of(rect)] == ["planar"]
-    for other in ({"type": "sphere", "to_world": T().scale([1.0, 2.0, 1.0])}, {"type": "disk"}, {"type": "cylinder"}):
+    for other in ({"type": "sphere", "to_world": T().scale([1.0, 2.0, 1.0])}, {"type": "disk"},
+                  {"type": "cylinder", "to_world": T().scale([1.0, 2.0, 3.0])}):
         _, s = one_shape(other)
         assert sv.convex_of(s) is None, other
+    _, cyl = one_shape({"type": "cylinder"})
+    assert [p.kind for p in sv.convex_of(cyl)] == ["tube"]
     overlap = mi.load_dict({"type": "scene", "wood": bsdf,
                             "a": {"type": "cube", "bsdf": {"type": "ref", "id": "wood"}},
                             "b": {"type": "cube", "to_world": T().translate([1.0, 1.0, 0]).scale([1.0, 0.5, 1.0]),

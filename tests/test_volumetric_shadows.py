@@ -118,20 +118,26 @@ def theta_of(o, d, p):
 
 def sphere_shadow(o, d, t_b, p, c, r, m=40001):
     """float64: the shadowed interval (t1, t2) of [0, t_b] of the ray behind the sphere (c, r) from
-    the light p, or None (the shadow volume of a convex body is convex: one interval along a line);
-    ends to 1e-13 in theta by bisection of the exact test."""
+    the light p, or None (:func:`convex_shadow`)."""
+    return convex_shadow(o, d, t_b, p, lambda x, p: seg_hits_sphere(x, p, c, r), m)
+
+
+def convex_shadow(o, d, t_b, p, seg_hits, m=40001):
+    """float64: the shadowed interval (t1, t2) of [0, t_b] of the ray from the light p, ``seg_hits(x,
+    p)`` the exact segment test of a convex occluder, or None (the shadow volume of a convex body is
+    convex: one interval along a line); ends to 1e-13 in theta by bisection of the exact test."""
     th, t_of = theta_of(o, d, p)
     a, b = th(0.0), th(t_b)
     ths = a + (np.arange(m) + 0.5) / m * (b - a)
     ts = np.array([t_of(x) for x in ths])
-    sh = seg_hits_sphere(o + np.outer(ts, d), p, c, r)
+    sh = seg_hits(o + np.outer(ts, d), p)
     if not sh.any():
         return None
     idx = np.flatnonzero(sh)
     assert np.all(np.diff(idx) == 1)
 
     def hit(x):
-        return bool(seg_hits_sphere((o + t_of(x) * d)[None], p, c, r)[0])
+        return bool(seg_hits((o + t_of(x) * d)[None], p)[0])
 
     def edge(lit, dark):
         for _ in range(80):
@@ -299,6 +305,43 @@ def test_thin_occluder_in_closed_form_is_exact_at_one_spp():
         assert exact < 0.99 * full
         worst = max(worst, abs(got[i] - exact) / full)
     print("thin occluder in closed form: worst |err| / unshadowed", worst)
+    assert worst <= F32_RTOL
+
+
+POLE = dict(p0=np.array([0.4, -2.0, 0.0]), p1=np.array([0.4, 2.0, 0.0]), r=0.08)
+POLE_P = np.array([0.0, 0.5, 0.0])
+POLE_O = np.array([3.0, 0.2, 2.0])
+
+
+def test_pole_beside_a_light_in_closed_form_is_exact_at_one_spp():
+    """A thin pole (Mitsuba's cylinder, an open tube) beside a point light, in closed form: rays passing
+    behind it equal the float64 value (quadrature minus the float64 shadow interval of the open tube)
+    to F32_RTOL of the unshadowed value at 1 spp; the shadow is really there."""
+    from test_shadow_volumes import tube_hit
+    seg_hits = tube_hit(POLE["p0"], POLE["p1"], POLE["r"])
+    rng = np.random.default_rng(7)
+    targets = np.c_[rng.uniform(0.7, 2.5, 64), rng.uniform(-1.0, 1.5, 64), rng.uniform(-0.15, 0.15, 64)]
+    o, d = f32(np.tile(POLE_O, (64, 1)), directions(POLE_O, targets))
+    pole = black({"type": "cylinder", "p0": POLE["p0"].tolist(), "p1": POLE["p1"].tolist(), "radius": POLE["r"]})
+    scene = ray_scene([point(POLE_P, 30.0)], [pole])
+    si = scene.ray_intersect(mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32))))
+    t_b = np.where(np.asarray(si.is_valid()), np.asarray(si.t, float), np.inf)
+    got = trace(scene, o, d, spp=1)[:, 0, 0]
+    integ = scene.integrator()
+    occ = integ.occluders_of(integ.model(scene).lights[0])
+    assert [c.kind for c in occ.convex] == ["tube"] and occ.sampled is None     # no visibility query
+    worst, n = 0.0, 0
+    for i in range(len(o)):
+        sh = convex_shadow(o[i], d[i], t_b[i], POLE_P, seg_hits)
+        if sh is None or not math.isinf(t_b[i]):
+            continue
+        n += 1
+        exact = ref_pieces(o[i], d[i], lit_minus(t_b[i], sh), POLE_P, 30.0)
+        full = ref_pieces(o[i], d[i], [(0.0, t_b[i])], POLE_P, 30.0)
+        assert exact < 0.995 * full
+        worst = max(worst, abs(got[i] - exact) / full)
+    print("pole in closed form: rays", n, "worst |err| / unshadowed", worst)
+    assert n >= 20
     assert worst <= F32_RTOL
 
 

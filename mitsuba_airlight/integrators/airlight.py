@@ -155,10 +155,11 @@ class AirlightIntegrator(AnalyticBase):
             lm = mm.lights[0]
             return dr.select(active, self.light_radiance(mm, lm, o, d, [(t_a, t_b)], wavelengths,
                                                          active, med), 0.0)
-        dr.eval(o, d, t_a, t_b, wavelengths, active, med.sigma_t, med.sigma_s)
         n = dr.width(o)
         total = dr.zeros(mi.Spectrum, n)
         loops, singles = self._light_loops(mm, wavelengths)
+        if singles:     # (their compaction reads the rays from memory)
+            dr.eval(o, d, t_a, t_b, wavelengths, active, med.sigma_t, med.sigma_s)
         for group in loops:
             total += self._loop_radiance(mm, group, o, d, t_a, t_b, wavelengths, active, med)
         # The others (a light path through other media, sampled visibility, gradients tracked): one

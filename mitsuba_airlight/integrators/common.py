@@ -58,10 +58,11 @@ class AnalyticBase(mi.SamplingIntegrator):
     def _refresh_occluders(self):
         """Read the convex occluders' geometry again (before tracing: ``params.update()`` may have
         moved them, and a host read inside a trace would change it)."""
-        if self._occluders is not None:
+        self._fresh = True
+        if self._occluders is not None and self._occluders.any:
             self._occluders = self._occluders.refreshed()
-            balls = self._occluders.rest_balls()
-            self._light_occluders = {id(lm): self._occluders.for_light(*cone, rest_balls=balls)
+            now = self._occluders.rest_now()
+            self._light_occluders = {id(lm): self._occluders.for_light(*cone, rest_now=now)
                                      for lm, cone in zip(self._model.lights, self._model.host_cones())}
 
     def occluders_of(self, lm):
@@ -69,8 +70,11 @@ class AnalyticBase(mi.SamplingIntegrator):
         only meets those in its cone), for its pose at the last ``render()`` (read again at each:
         a light moved by ``params.update()`` gets its occluders again)."""
         cache = self.__dict__.setdefault("_light_occluders", {})
-        if id(lm) not in cache:
-            cache[id(lm)] = self._occluders.for_light(*lm.host_cone())
+        if id(lm) in cache:
+            return cache[id(lm)]
+        if dr.flag(dr.JitFlag.SymbolicScope):
+            return self._occluders        # (no host read inside a symbolic loop: all of them, exact)
+        cache[id(lm)] = self._occluders.for_light(*lm.host_cone())
         return cache[id(lm)]
 
     def shadowed(self, lm=None) -> bool:
@@ -137,9 +141,15 @@ class AnalyticBase(mi.SamplingIntegrator):
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         # Build and validate the scene model before tracing: doing it inside the first sample()
         # call changed that trace (host reads mid-trace), so render 2 compiled a second kernel.
-        self.model(scene)
-        self._refresh_occluders()
-        return super().render(scene, sensor, seed, spp, develop, evaluate)
+        # (Mitsuba's render(scene, index) calls render(scene, sensor) back: prepare once)
+        if not getattr(self, "_in_render", False):
+            self.model(scene)
+            self._refresh_occluders()
+        self._in_render = True
+        try:
+            return super().render(scene, sensor, seed, spp, develop, evaluate)
+        finally:
+            self._in_render = False
 
     # -- derivatives (mi.render(scene, params) routes dr.forward / dr.backward here) --
     #
@@ -253,6 +263,9 @@ class AnalyticBase(mi.SamplingIntegrator):
         walk: surface direct lighting.
         """
         model = self.model(scene)
+        if not getattr(self, "_fresh", False):     # called directly, not through render()
+            self._refresh_occluders()
+        self._fresh = False
         self._gradients = tracks_gradients(mi.traverse(scene))
         # re-validate parameters that params.update() may have changed
         for obj in model.media + model.lights:
@@ -328,7 +341,8 @@ def surface_direct(scene, model, si, medium, active, crossings, loop: bool = Fal
         stack = stack_lights(model.lights, si.wavelengths, as_spots=True)
 
         def body(i, total):
-            return i + 1, total + _surface_light(scene, stack.gather(i), si, bsdf, ctx, medium, active, crossings)
+            return i + 1, total + _surface_light(scene, stack.gather(i), si, bsdf, ctx, medium, active, crossings,
+                                                 branch=True)
 
         return dr.while_loop((dr.zeros(mi.UInt32, width), dr.zeros(mi.Spectrum, width)),
                              lambda i, total: i < len(model.lights), body, label="airlight surface lights")[1]
@@ -339,17 +353,26 @@ def surface_direct(scene, model, si, medium, active, crossings, loop: bool = Fal
     return total
 
 
-def _surface_light(scene, prm, si, bsdf, ctx, medium, active, crossings):
+def _surface_light(scene, prm, si, bsdf, ctx, medium, active, crossings, branch: bool = False):
     """One light's direct lighting of the surface at ``si`` (``prm``: its :class:`LightParams`, per
     lane). The light's geometry comes from the model (as Mitsuba's sample_direction computes it), not
-    the emitter query: a width-1 pose broadcast once keeps reverse mode to one adjoint kernel."""
+    the emitter query: a width-1 pose broadcast once keeps reverse mode to one adjoint kernel.
+    ``branch``: the BSDF and the shadow ray under ``dr.if_stmt`` on the light reaching the point (a
+    spot's cone): SIMD packets outside it skip them."""
     to_light = prm.p - si.p
     dist = dr.norm(to_light)
     ok = active & (dist > 0)
     wo = to_light / dr.select(ok, dist, 1.0)
     spec = prm.intensity(-wo) / dr.select(ok, dr.square(dist), 1.0)
-    f = bsdf.eval(ctx, si, si.to_local(wo), ok)
-    shadow = si.spawn_ray(wo)
-    m0 = dr.select(si.is_medium_transition(), si.target_medium(wo), medium)
-    tr = transmittance(scene, shadow, m0, dist * (1.0 - 1e-4), ok, crossings)
-    return dr.select(ok, f * spec * tr, 0.0)
+
+    def shade(ok):
+        f = bsdf.eval(ctx, si, si.to_local(wo), ok)
+        shadow = si.spawn_ray(wo)
+        m0 = dr.select(si.is_medium_transition(), si.target_medium(wo), medium)
+        tr = transmittance(scene, shadow, m0, dist * (1.0 - 1e-4), ok, crossings)
+        return dr.select(ok, f * spec * tr, 0.0)
+
+    if not branch:
+        return shade(ok)
+    ok &= (dr.max(spec) if dr.size_v(spec) > 1 else spec) > 0
+    return dr.if_stmt((ok,), ok, shade, lambda ok: dr.zeros(mi.Spectrum, dr.width(ok)))

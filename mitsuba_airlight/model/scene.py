@@ -122,6 +122,11 @@ class MediumModel:
             raise SceneError(f"airlight: medium {self.name}: 'sigma_t' and 'albedo' must be constant "
                              f"(uniform/rgb/spectrum values, not volume grids)")
         sc = float(_values(p["scale"])[0]) if "scale" in p else 1.0
+        # validated again at every render (params.update() may have changed them), but checked only
+        # when the raw parameters changed: sampling the coefficients launches kernels
+        raw = (tuple(_values(p["sigma_t.value.value"])), tuple(_values(p["albedo.value.value"])), sc, self.hg_g())
+        if self.__dict__.get("_validated") == raw:
+            return
         # the values the medium actually uses (in spectral variants the raw parameters of an rgb
         # spectrum are upsampling coefficients, not coefficients of the medium): sample them
         mei = dr.zeros(mi.MediumInteraction3f, 16)
@@ -144,6 +149,7 @@ class MediumModel:
         g = self.hg_g()
         if g is not None and not (-1.0 < g < 1.0):
             raise SceneError(f"airlight: medium {self.name}: HG phase 'g' must satisfy |g| < 1, got {g}")
+        self._validated = raw
 
 
 def medium_coefficients(medium_ptr, p, wavelengths, active):
@@ -660,7 +666,13 @@ def transmittance(scene, ray, medium, t_max, active, crossings: int):
     remaining = mi.Float(t_max)
     medium = mi.MediumPtr(medium)
     active = mi.Bool(active)
-    for _ in range(1 + crossings):
+    if crossings == 0:
+        # nothing to pass through (the scene has no null-BSDF shape): a hit blocks, and the any-hit
+        # query is cheaper than the full intersection
+        shadow = mi.Ray3f(ray.o, ray.d, remaining, ray.time, ray.wavelengths)
+        active &= ~scene.ray_test(shadow, active)
+        tr[~active] = 0.0
+    for _ in range(1 + crossings if crossings else 0):
         si = scene.ray_intersect(ray, active)
         hit = active & si.is_valid() & (si.t < remaining)
         seg = dr.select(hit, si.t, remaining)

@@ -22,13 +22,22 @@ interval. It is found per lane as follows:
   tangent circle, :math:`(x - p)\cdot u \ge D\cos^2\alpha`; on the line the cone is a quadratic
   inequality in :math:`t` (its forward nappe chosen by the sign of :math:`(x - p)\cdot u`), and the plane
   one more clip. Camera segments lie outside the ball (they end on it), where this is exact.
+* **Tube** (Mitsuba's ``cylinder``: an open tube, no caps) from a light *beside* it (outside the
+  infinite cylinder, axially between the ends): no segment from the light can enter through an open
+  end, so the shadow is the capped solid's, convex, one interval. Visibility changes along the line
+  only where the segment to the light starts or stops crossing the side: at the two planes through
+  the light touching the cylinder, on the cones from the light through the two rims (a quadratic
+  each), where the line itself crosses the cylinder or an end plane. Those candidates cut the
+  segment into pieces, each classified at its middle by the exact segment test; the shadow is the
+  hull of the dark pieces. A light beyond an end or inside the cylinder sees through the tube (up to
+  two intervals): those lights keep sampled visibility for it (``shadows.Occluders.for_light``).
 
 What is exact: everything above, to float32 rounding of the plane and quadric coefficients (measured in
 ``tests/test_shadow_volumes.py`` against float64 segment tests: interval ends within 1e-5 of the
-distance). Not covered here (left to the sampled visibility of :mod:`shadows`): meshes that are not
+distance; tube 2.0e-6 rad). Not covered here (left to the sampled visibility of :mod:`shadows`): meshes that are not
 convex, open non-planar meshes, meshes of more than :data:`MAX_TRIANGLES` triangles or pieces of more
-than :data:`MAX_FACES` faces (a finely tessellated convex mesh), and Mitsuba's other analytic shapes
-(disk, cylinder: an open tube).
+than :data:`MAX_FACES` faces (a finely tessellated convex mesh), disks, elliptic cylinders, and tubes
+seen from a light that looks into them.
 
 The geometry is read on the host when the scene model is built (:func:`convex_of`) and again at every
 render (``shadows.Occluders.refreshed``), so shapes moved through ``params.update()`` stay right; their
@@ -41,6 +50,8 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+
+from mitsuba_airlight.core.dual import _sort
 
 #: coplanarity and convexity tolerance, as a fraction of the shape's bounding-box diagonal: Mitsuba's
 #: meshes store float32 vertices (relative rounding 6e-8), and a face bent by more than 1e-5 of the
@@ -59,6 +70,13 @@ MAX_FACES = 32
 #: at most this many convex occluders are handled in closed form; the lit gaps between them are found
 #: with K^2 comparisons per ray (:func:`shadows._gaps`), and beyond 16 the sampled visibility is cheaper
 MAX_EXACT = 16
+#: a tube's light must lie this fraction of the radius outside the cylinder for the closed form (at the
+#: surface the silhouette rectangle degenerates to a line)
+TUBE_MARGIN = 1e-4
+#: balls per tube axis in :func:`axis_balls` (per-light culling): a 6.7 m pole of radius 0.1 is
+#: covered by balls of radius 0.103 (the street's poles, 1.1 m from their lamps, are then seen 31 deg
+#: off the lamp axis instead of the 22 deg that one bounding ball gives, against the 25 deg cutoff)
+AXIS_BALLS = 128
 
 
 @dataclass(frozen=True)
@@ -77,12 +95,23 @@ class Face:
 @dataclass(frozen=True)
 class ConvexShape:
     """A convex occluder: ``kind`` 'closed' (a closed convex mesh), 'planar' (a convex planar mesh,
-    shadowing from both sides) or 'sphere' (``sphere``: centre and radius)."""
+    shadowing from both sides), 'sphere' (``sphere``: centre and radius) or 'tube' (Mitsuba's
+    ``cylinder``, an open tube: ``tube`` = base point, unit axis, length, radius; closed form only for
+    lights :meth:`sees_tube_whole`, see the module docstring)."""
     name: str
     kind: str
     faces: tuple = ()
     sphere: tuple = None
     shape: object = None
+    tube: tuple = None
+
+    def sees_tube_whole(self, p) -> bool:
+        """A tube's light (host floats) beside it: outside the infinite cylinder and axially within
+        its length, where no segment from the light can enter the tube through an open end."""
+        b0, a, length, r = (np.asarray(x, dtype=float) for x in self.tube)
+        w = np.asarray(p, dtype=float) - b0
+        z = float(w @ a)
+        return 0.0 <= z <= float(length) and float(np.linalg.norm(w - z * a)) > float(r) * (1.0 + TUBE_MARGIN)
 
     def covering_balls(self):
         """Balls (centres ``(n, 3)``, radii ``(n,)``, host floats) whose union holds the shape's surface
@@ -90,9 +119,24 @@ class ConvexShape:
         shape meets its surface, so a light's cone that misses every ball misses its shadow."""
         if self.kind == "sphere":
             return np.array([self.sphere[0]], dtype=float), np.array([float(self.sphere[1])])
+        if self.kind == "tube":
+            b0, a, length, r = self.tube
+            return axis_balls(np.asarray(b0, dtype=float), np.asarray(a, dtype=float) * length, r)
         balls = [(np.array(f.centroid), max(float(np.linalg.norm(np.array(v) - f.centroid)) for v in f.verts))
                  for f in self.faces]
         return np.array([b[0] for b in balls]), np.array([b[1] for b in balls])
+
+    def bounding_ball(self):
+        """One ball (centre ``(1, 3)``, radius ``(1,)``) around all of the shape: another cover, tighter
+        than :meth:`covering_balls` on the side of a box's face balls that bulge out of it."""
+        if self.kind == "sphere":
+            return self.covering_balls()
+        if self.kind == "tube":
+            b0, a, length, r = (np.asarray(x, dtype=float) for x in self.tube)
+            return (b0 + 0.5 * length * a)[None, :], np.array([float(np.hypot(0.5 * length, r))])
+        pts = np.array([v for f in self.faces for v in f.verts], dtype=float)
+        c = 0.5 * (pts.min(0) + pts.max(0))
+        return c[None, :], np.array([float(np.max(np.linalg.norm(pts - c, axis=1)))])
 
     def setup(self, p):
         """What depends on the light at ``p`` alone (width 1 for one light: evaluated once per light,
@@ -100,6 +144,8 @@ class ConvexShape:
         not seen edge-on) and its half-spaces ``h . x + e >= 0``; whether ``p`` is inside."""
         if self.kind == "sphere":
             return _sphere_setup(self.sphere, p)
+        if self.kind == "tube":
+            return _tube_setup(self.tube, p)
         faces, inside = [], mi.Bool(True)
         for f in self.faces:
             side = dr.dot(mi.Vector3f(*f.normal), p) - f.offset     # > 0: p in front of the plane
@@ -113,6 +159,8 @@ class ConvexShape:
         shadow (empty where ``hi <= lo``); ``setup``: :meth:`setup` for the light."""
         if self.kind == "sphere":
             return _sphere_shadow(self.sphere, setup, o, d, t_a, t_b)
+        if self.kind == "tube":
+            return _tube_shadow(self.tube, setup, o, d, t_a, t_b)
         faces, inside = setup
         t_a, t_b = mi.Float(t_a), mi.Float(t_b)
         lo, hi = dr.full(mi.Float, dr.inf, dr.width(o)), dr.full(mi.Float, -dr.inf, dr.width(o))
@@ -143,14 +191,19 @@ def _clip(lo, hi, a, b):
 def _face_halfspaces(f: Face, side, p):
     """The shadow volume of the convex polygon ``f`` (light on the side ``side`` of its plane) as
     half-spaces ``(h, e)``: beyond the plane, and inside every edge plane through ``p``."""
+    return _polygon_halfspaces([mi.Point3f(*v) for v in f.verts], mi.Vector3f(*f.normal), f.offset,
+                               mi.Point3f(*f.centroid), side, p)
+
+
+def _polygon_halfspaces(verts, n, offset, c, side, p):
+    """:func:`_face_halfspaces` of a polygon given as arrays: vertices in order, normal, plane offset,
+    an interior point ``c``."""
     sgn = dr.select(side > 0, 1.0, -1.0)
-    n = mi.Vector3f(*f.normal)
     # beyond the plane: sgn (n . x - offset) <= -PLANE_INSET |side|
-    out = [(-sgn * n, sgn * f.offset - PLANE_INSET * dr.abs(side))]
-    c = mi.Point3f(*f.centroid)
-    m_verts = len(f.verts)
+    out = [(-sgn * n, sgn * offset - PLANE_INSET * dr.abs(side))]
+    m_verts = len(verts)
     for i in range(m_verts):
-        qi, qj = mi.Point3f(*f.verts[i]), mi.Point3f(*f.verts[(i + 1) % m_verts])
+        qi, qj = verts[i], verts[(i + 1) % m_verts]
         m = dr.cross(qi - p, qj - p)
         m = m * dr.select(dr.dot(m, c - p) >= 0, 1.0, -1.0)   # the polygon's side of the edge plane
         out.append((m, -dr.dot(m, p)))
@@ -213,6 +266,96 @@ def _sphere_shadow(sphere, setup, o, d, t_a, t_b):
     return _light_inside(inside, dr.norm(_interior_point(o, d, t_a, t_b) - c) > r, t_a, t_b, lo, hi)
 
 
+def _tube_setup(tube, p):
+    """What the tube's shadow needs of the light at ``p``: ``p`` relative to the tube (axial ``z_p``,
+    radial vector ``P_perp``) and the normals of the two planes through ``p`` along the axis that touch
+    the cylinder (their crossings are where a ray from ``p`` starts or stops passing the axis within
+    r)."""
+    b0, a, r = mi.Point3f(*tube[0]), mi.Vector3f(*tube[1]), tube[3]
+    w = p - b0
+    z_p = dr.dot(w, a)
+    P_perp = w - z_p * a
+    rho = dr.norm(P_perp)
+    e1 = P_perp / rho
+    e2 = dr.cross(a, e1)
+    sin = r / rho
+    cos = dr.sqrt(dr.maximum(1.0 - sin * sin, 0.0))
+    normals = [dr.cross(a, r * (sin * e1 + sgn * cos * e2) - P_perp) for sgn in (1.0, -1.0)]
+    return p, z_p, P_perp, normals
+
+
+def _roots(A, B, C):
+    """Both roots of A t^2 + 2 B t + C = 0 without cancellation (NaN where there is none)."""
+    disc = dr.square(B) - A * C
+    sq = dr.sqrt(dr.select(disc >= 0, disc, dr.nan))
+    q = -(B + dr.copysign(sq, B))
+    return q / A, C / q
+
+
+def _crosses_side(tube, setup, x):
+    """Per lane: the segment from the light to ``x`` crosses the tube's side (the cylinder's surface
+    between its ends): where the segment's squared distance to the axis, a quadratic in its
+    parameter s, equals r^2 at an s in [0, 1] whose point lies between the end planes."""
+    b0, a, length, r = mi.Point3f(*tube[0]), mi.Vector3f(*tube[1]), tube[2], tube[3]
+    p, z_p, P_perp, _ = setup
+    v = x - p
+    dz = dr.dot(v, a)
+    v_perp = v - dz * a
+    hit = mi.Bool(False)
+    for s_ in _roots(dr.dot(v_perp, v_perp), dr.dot(P_perp, v_perp), dr.dot(P_perp, P_perp) - r * r):
+        z = z_p + s_ * dz
+        hit |= (s_ >= 0) & (s_ <= 1) & (z >= 0) & (z <= length)
+    return hit
+
+
+def _tube_shadow(tube, setup, o, d, t_a, t_b):
+    """The line's interval in the shadow of a tube (a light beside it: the shadow is the capped solid's,
+    convex, one interval). Visibility changes along the line only where the segment from the light
+    starts or stops crossing the side: where it touches the cylinder (the two tangent planes), passes
+    a rim (the cones from the light through the end circles: a quadratic each), or where the line's
+    point itself crosses the cylinder or an end plane. Those candidates (spurious ones are harmless)
+    cut [t_a, t_b] into pieces; each piece is classified at its middle (:func:`_crosses_side`) and the
+    shadow is the hull of the shadowed ones."""
+    b0, a, length, r = mi.Point3f(*tube[0]), mi.Vector3f(*tube[1]), tube[2], tube[3]
+    p, z_p, P_perp, normals = setup
+    t_a, t_b = mi.Float(t_a), mi.Float(t_b)
+    w0 = o - b0
+    wa, da = dr.dot(w0, a), dr.dot(d, a)
+    w_perp, d_perp = w0 - wa * a, d - da * a
+    cand = [-dr.dot(n, o - p) / dr.dot(n, d) for n in normals]                        # tangent planes
+    cand += list(_roots(dr.dot(d_perp, d_perp), dr.dot(w_perp, d_perp), dr.dot(w_perp, w_perp) - r * r))
+    cand += [-wa / da, (length - wa) / da]                                            # end planes
+    for z0 in (0.0, length):                                                          # rim cones
+        # |P_perp (z - z_p) + (x_perp - P_perp)(z0 - z_p)|^2 = r^2 (z - z_p)^2, linear inside in t
+        V0 = P_perp * (wa - z_p) + (w_perp - P_perp) * (z0 - z_p)
+        V1 = P_perp * da + d_perp * (z0 - z_p)
+        dl0, dl1 = wa - z_p, da
+        cand += list(_roots(dr.dot(V1, V1) - r * r * dl1 * dl1, dr.dot(V0, V1) - r * r * dl0 * dl1,
+                            dr.dot(V0, V0) - r * r * dl0 * dl0))
+    cand = [dr.select(dr.isfinite(c) & (c > t_a), dr.minimum(c, t_b), t_a) for c in cand]
+    # an unbounded segment's last piece reaches past every candidate: classified at a finite point
+    last = cand[0]
+    for c in cand[1:]:
+        last = dr.maximum(last, c)
+    far = dr.select(dr.isfinite(t_b), t_b, 2.0 * last + dr.abs(t_a) + 1.0)
+    edges = [t_a] + _sort(cand) + [far]
+    lo, hi = dr.full(mi.Float, dr.inf, dr.width(o)), dr.full(mi.Float, -dr.inf, dr.width(o))
+    for e0, e1 in zip(edges[:-1], edges[1:]):
+        dark = (e1 > e0) & _crosses_side(tube, setup, o + d * (0.5 * (e0 + e1)))
+        lo = dr.select(dark, dr.minimum(lo, e0), lo)
+        hi = dr.select(dark, dr.maximum(hi, e1), hi)
+    return lo, dr.select(dr.isfinite(t_b) | (hi < far), hi, t_b)
+
+
+def axis_balls(b0, axis, r, n: int = None):
+    """Balls (centres ``(n, 3)``, radii ``(n,)``) covering a tube from ``b0`` along ``axis`` (a vector:
+    its length is the tube's) of radius ``r``: a chain of ``n`` (:data:`AXIS_BALLS`)."""
+    n = AXIS_BALLS if n is None else n
+    u = (np.arange(n) + 0.5) / n
+    half = 0.5 * float(np.linalg.norm(axis)) / n
+    return b0 + u[:, None] * axis, np.full(n, float(np.hypot(half, r)))
+
+
 # -- host side: which shapes are convex, and their faces -------------------------------------------
 
 def convex_of(shape) -> list[ConvexShape] | None:
@@ -223,6 +366,9 @@ def convex_of(shape) -> list[ConvexShape] | None:
     if shape.class_name() == "Sphere":
         sphere = _sphere_of(shape, name)
         return [sphere] if sphere is not None else None
+    if shape.class_name() == "Cylinder":
+        tube = tube_of(shape, name)
+        return [tube] if tube is not None else None
     if not shape.is_mesh():
         return None
     v = np.array(shape.vertex_positions_buffer(), dtype=np.float64).reshape(-1, 3)
@@ -299,6 +445,22 @@ def _sphere_of(shape, name):
     if np.ptp(axes) > 1e-6 * axes.max():      # an ellipsoid: not handled here
         return None
     return ConvexShape(name, "sphere", sphere=(tuple(float(x) for x in m[:3, 3]), float(axes[0])), shape=shape)
+
+
+def tube_of(shape, name=None, m=None):
+    """A Mitsuba ``cylinder`` (an open tube: local radius 1, z in [0, 1]) as a 'tube'
+    :class:`ConvexShape`, or None when its transform is not a rotation with a uniform radius scale;
+    ``m``: its to_world matrix when already read."""
+    if m is None:
+        m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64).reshape(4, 4)
+    ex, ey, ez = m[:3, 0], m[:3, 1], m[:3, 2]
+    r, length = float(np.linalg.norm(ex)), float(np.linalg.norm(ez))
+    if r <= 0 or length <= 0 or abs(float(np.linalg.norm(ey)) - r) > 1e-6 * r or \
+            max(abs(ex @ ey), abs(ex @ ez) / length, abs(ey @ ez) / length) > 1e-6 * r:
+        return None
+    a = ez / length
+    return ConvexShape(name or shape.id() or "cylinder", "tube", shape=shape,
+                       tube=(tuple(float(x) for x in m[:3, 3]), tuple(float(x) for x in a), length, r))
 
 
 def _planes(v, tri, tol):

@@ -97,6 +97,7 @@ class Occluders:
     convex: list = field(default_factory=list)
     sampled: object = None
     rest: list = field(default_factory=list)
+    exact: bool = True
 
     @staticmethod
     def of(scene, exact: bool = True) -> "Occluders":
@@ -109,7 +110,8 @@ class Occluders:
         convex, rest = [], []
         for s in shapes:
             pieces = shadow_volumes.convex_of(s) if exact else None
-            if pieces and len(convex) + len(pieces) <= shadow_volumes.MAX_EXACT:
+            # tubes: in closed form per light, for the lights beside them (Occluders.for_light)
+            if pieces and pieces[0].kind != "tube" and len(convex) + len(pieces) <= shadow_volumes.MAX_EXACT:
                 convex += pieces
             else:
                 rest.append(s)
@@ -117,7 +119,7 @@ class Occluders:
         for s in rest:
             box.expand(s.bbox())
         return Occluders(_scene_of(shapes), tuple(box.min), tuple(box.max), [s.id() for s in shapes],
-                         convex, _scene_of(rest) if rest else None, rest)
+                         convex, _scene_of(rest) if rest else None, rest, exact)
 
     @property
     def any(self) -> bool:
@@ -136,36 +138,51 @@ class Occluders:
             now += pieces
         if now == self.convex:
             return self
-        return Occluders(self.scene, self.bbox_min, self.bbox_max, self.names, now, self.sampled, self.rest)
+        return Occluders(self.scene, self.bbox_min, self.bbox_max, self.names, now, self.sampled, self.rest,
+                         self.exact)
 
-    def rest_balls(self) -> list:
-        """:func:`covering_balls` of the sampled occluders, as they are now."""
-        return covering_balls(self.rest)
+    def rest_now(self) -> list:
+        """Per sampled occluder, as it is now: (:func:`covering_balls`, its 'tube'
+        :class:`~shadow_volumes.ConvexShape` or None), read once for all lights."""
+        return covering_balls(self.rest, tubes=self.exact)
 
-    def for_light(self, p, axis=None, cutoff=None, rest_balls=None) -> "Occluders":
-        """The occluders that can shadow light from ``p`` (host floats) within its cone (unit ``axis``,
-        half-angle ``cutoff`` in radians; None: a point light, every occluder): an occluder whose
-        surface lies outside the cone only meets rays from ``p`` that light nothing, so it shadows
-        no lit fog (exact; the street's poles stand outside every lamp's cone). The kept sampled
-        shapes stay in the full sampled scene (no new Mitsuba scene per light), with the bounding
-        box narrowed to them; none kept: ``sampled`` None, no visibility query. ``rest_balls``:
-        :meth:`rest_balls`, read once for all lights."""
-        if axis is None or not self.any:
+    def for_light(self, p, axis=None, cutoff=None, rest_now=None) -> "Occluders":
+        """The occluders as light from ``p`` (host floats) meets them.
+
+        * Within its cone (unit ``axis``, half-angle ``cutoff`` in radians; None: a point light): an
+          occluder whose surface lies outside the cone only meets rays from ``p`` that light
+          nothing, so it shadows no lit fog (exact; the street's poles stand outside every lamp's
+          cone).
+        * Tubes (Mitsuba cylinders) beside the light are shadows in closed form; when every kept
+          sampled occluder is such a tube, no visibility query is left (``sampled`` None).
+        The kept sampled shapes stay in the full sampled scene (no new Mitsuba scene per light), with
+        the bounding box narrowed to them. ``rest_now``: :meth:`rest_now`."""
+        if not self.any:
             return self
-        p, axis = np.asarray(p, dtype=float), np.asarray(axis, dtype=float)
-        convex = [c for c in self.convex if balls_meet_cone(*c.covering_balls(), p, axis, cutoff)]
+        p = np.asarray(p, dtype=float)
+        spot = axis is not None
+        axis = np.asarray(axis, dtype=float) if spot else None
+        # a shape's surface can meet the cone only where every cover of it does
+        convex = [c for c in self.convex if not spot or (balls_meet_cone(*c.covering_balls(), p, axis, cutoff)
+                                                         and balls_meet_cone(*c.bounding_ball(), p, axis, cutoff))]
         box = mi.ScalarBoundingBox3f()
-        kept = 0
-        for s, balls in zip(self.rest, self.rest_balls() if rest_balls is None else rest_balls):
-            if balls_meet_cone(*balls, p, axis, cutoff):
-                box.expand(s.bbox())
-                kept += 1
+        kept = []
+        for s, (balls, tube) in zip(self.rest, self.rest_now() if rest_now is None else rest_now):
+            b = s.bbox()
+            lo, hi = np.array(b.min, dtype=float), np.array(b.max, dtype=float)
+            if not spot or (balls_meet_cone(*balls, p, axis, cutoff) and balls_meet_cone(
+                    (0.5 * (lo + hi))[None, :], [0.5 * float(np.linalg.norm(hi - lo))], p, axis, cutoff)):
+                box.expand(b)
+                kept.append(tube)
+        if kept and all(t is not None and t.sees_tube_whole(p) for t in kept) and \
+                len(convex) + len(kept) <= shadow_volumes.MAX_EXACT:
+            convex, kept, box = convex + kept, [], mi.ScalarBoundingBox3f()
         if not convex and not kept:
             return Occluders()
-        if len(convex) == len(self.convex) and kept == len(self.rest):
+        if len(convex) == len(self.convex) and len(kept) == len(self.rest):
             return self
         return Occluders(self.scene, tuple(box.min), tuple(box.max), self.names, convex,
-                         self.sampled if kept else None, self.rest)
+                         self.sampled if kept else None, self.rest, self.exact)
 
     def may_shadow(self, p, a, b):
         """Per ray: whether the sampled occluders' bounding box overlaps the bounding box of the
@@ -194,24 +211,24 @@ class Occluders:
 #: margin (radians) of the cone test of :meth:`Occluders.for_light`: far above float32 rounding of the
 #: host geometry (~1e-7), far below any cone a user would tell apart from the next
 CONE_MARGIN = 1e-4
-#: balls per cylinder axis in :func:`covering_balls`: a 6.7 m pole of radius 0.1 is covered by balls
-#: of radius 0.103 (the street's poles, 1.1 m from their lamps, are then seen 31 deg off the lamp
-#: axis instead of the 22 deg that one bounding ball gives, against the 25 deg cutoff)
-AXIS_BALLS = 128
-
-
-def covering_balls(shapes) -> list:
-    """Per shape, balls (centres ``(n, 3)``, radii ``(n,)``, host floats) whose union holds its
-    surface: a triangle each for a mesh, a chain along the axis for a cylinder, a sphere itself, a
-    disk's bounding ball; any other shape's bounding box ball. The analytic shapes' transforms are
-    read in one batch (a Matrix4f read alone launches a kernel: one per shape and light made the
-    street's frame 1.2k launches)."""
+def covering_balls(shapes, tubes: bool = False) -> list:
+    """Per shape, (balls, tube): balls (centres ``(n, 3)``, radii ``(n,)``, host floats) whose union
+    holds its surface (a triangle each for a mesh, a chain along the axis for a cylinder, a sphere
+    itself, a disk's bounding ball; any other shape's bounding box ball), and for a cylinder with
+    ``tubes`` its 'tube' :class:`~shadow_volumes.ConvexShape` (None otherwise). The analytic shapes'
+    transforms are read in one batch (a Matrix4f read alone launches a kernel: one per shape and
+    light made the street's frame 1.2k launches)."""
     analytic = [s for s in shapes if not s.is_mesh() and s.class_name() in ("Cylinder", "Disk", "Sphere")]
     mats = {}
     if analytic:
         both = np.array(stacked([mi.traverse(s)["to_world"].matrix for s in analytic]), dtype=float)
-        mats = {id(s): both[..., j] if both.ndim == 3 else both for j, s in enumerate(analytic)}
-    return [_balls_of(s, mats.get(id(s))) for s in shapes]
+        mats = {id(s): both[..., j] for j, s in enumerate(analytic)}
+    out = []
+    for s in shapes:
+        m = mats.get(id(s))
+        tube = shadow_volumes.tube_of(s, m=m) if tubes and m is not None and s.class_name() == "Cylinder" else None
+        out.append((_balls_of(s, m), tube))
+    return out
 
 
 def _balls_of(shape, m):
@@ -225,10 +242,7 @@ def _balls_of(shape, m):
         o = m[:3, 3]
         radius = float(max(np.linalg.norm(m[:3, 0]), np.linalg.norm(m[:3, 1])))
         if name == "Cylinder":
-            axis = m[:3, 2]
-            u = (np.arange(AXIS_BALLS) + 0.5) / AXIS_BALLS
-            half = 0.5 * float(np.linalg.norm(axis)) / AXIS_BALLS
-            return o + u[:, None] * axis, np.full(AXIS_BALLS, math.hypot(half, radius))
+            return shadow_volumes.axis_balls(o, m[:3, 2], radius)
         if name == "Sphere":
             radius = float(np.max(np.linalg.norm(m[:3, :3], axis=0)))
         return o[None, :], np.array([radius])

@@ -45,7 +45,9 @@ MAX_LANES = 1 << 24
 THRESHOLDS = (1e-2, 1e-3)
 #: scenes whose reference can be checked against reference.inscatter (one point light, unbounded fog)
 CHECKABLE = ("point_fog", "hg_halo")
-TARGETS = {"point_fog": 2.2, "lighthouse": 6.0, "street": 20.0, "shafts_window": 12.0, "shafts_room": 12.0}
+#: airlight / floor frame-time targets (issue 15; street with all 16 lamps, light_cutoff 0)
+TARGETS = {"point_fog": 1.5, "hg_halo": 2.0, "lighthouse": 4.0, "street": 6.0, "shafts_window": 8.0,
+           "shafts_room": 8.0}
 #: scenes with volumetric shadows: their frame time is also reported without shadows (shadows=false)
 SHADOW_SCENES = ("shafts_window", "shafts_room", "shafts_street", "shafts_lighthouse")
 
@@ -463,8 +465,8 @@ def run_targets(args, results: dict) -> list[dict]:
             else:
                 cut = float(args.light_cutoff)
                 note = f"light_cutoff = {cut:g} (given)"
-            integs["airlight"] = mi.load_dict({"type": "airlight", "light_cutoff": cut})
-            integs["airlight_nocut"] = mi.load_dict({"type": "airlight"})
+            integs["airlight"] = mi.load_dict({"type": "airlight"})
+            integs["airlight_cut"] = mi.load_dict({"type": "airlight", "light_cutoff": cut})
         else:
             integs["airlight"] = mi.load_dict({"type": "airlight"})
         if name in SHADOW_SCENES:
@@ -474,8 +476,8 @@ def run_targets(args, results: dict) -> list[dict]:
         ft = frame_times(scene, integs, rounds)
         ratio = ft["airlight"]["median_s"] / ft["floor"]["median_s"]
         extra = ""
-        if "airlight_nocut" in ft:
-            extra = f"; without culling {ft['airlight_nocut']['median_s'] / ft['floor']['median_s']:.1f}×"
+        if "airlight_cut" in ft:
+            extra = f"; with culling {ft['airlight_cut']['median_s'] / ft['floor']['median_s']:.2f}×"
         if "airlight_noshadow" in ft:
             extra = (f"; without shadows (wrong here) "
                      f"{ft['airlight_noshadow']['median_s'] / ft['floor']['median_s']:.1f}×")

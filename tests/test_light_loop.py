@@ -1,0 +1,143 @@
+"""The light loop and per-light occluder culling (issue 15).
+
+* The symbolic loop over a kind of lights (``AirlightIntegrator._light_loops``: stacked parameters,
+  the cone interval, ``light_cutoff`` and closed-form shadow gaps decided per ray in one kernel) and
+  the loop over lights of surface lighting give the image of one traced kernel per light, to float32
+  rounding, on the shipped multi-light and shadow scenes.
+* Kernel launches per frame do not grow with the number of lights.
+* A spot only meets the occluders in its cone (``shadows.Occluders.for_light``): the cone test of
+  covering balls against sampled ball surfaces, and renders with culling equal those without it for
+  an occluder just outside and just inside the cone.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import mitsuba_airlight
+from mitsuba_airlight.model import shadows
+from mitsuba_airlight.tools.bench import fog_lights_scene, kernel_launches
+
+mitsuba_airlight.register("llvm_ad_rgb")
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+
+
+def _per_light(integrator):
+    """The integrator forced onto one traced kernel per light (the path gradients take)."""
+    integrator._light_loops = lambda mm, wl: ([], list(mm.lights))
+    integrator.loops_lights = lambda wl: False
+    return integrator
+
+
+def _render(scene, integrator, spp=1):
+    return np.array(mi.render(scene, integrator=integrator, spp=spp, seed=0))
+
+
+@pytest.mark.parametrize("name", ["street", "lighthouse", "shafts_window", "shafts_street", "chromatic"])
+def test_light_loop_matches_one_kernel_per_light(name):
+    scene = mi.load_file(str(SCENES / f"{name}.xml"), res_x=48, res_y=48, spp=1)
+    looped = _render(scene, mi.load_dict({"type": "airlight"}))
+    single = _render(scene, _per_light(mi.load_dict({"type": "airlight"})))
+    assert np.all(np.isfinite(looped))
+    assert np.linalg.norm(looped - single) <= 1e-6 * np.linalg.norm(single)
+    assert np.abs(looped - single).max() <= 1e-5 * np.abs(single).max()
+
+
+def test_light_loop_with_light_cutoff_matches_one_kernel_per_light():
+    scene = mi.load_file(str(SCENES / "street.xml"), res_x=48, res_y=48, spp=1)
+    props = {"type": "airlight", "light_cutoff": 0.5}
+    looped = _render(scene, mi.load_dict(props))
+    single = _render(scene, _per_light(mi.load_dict(props)))
+    full = _render(scene, mi.load_dict({"type": "airlight"}))
+    assert np.linalg.norm(looped - single) <= 1e-6 * np.linalg.norm(single)
+    assert np.linalg.norm(looped - full) > 0        # the cutoff culled something
+
+
+def test_launches_per_frame_do_not_grow_with_lights():
+    counts = []
+    for n in (2, 16):
+        scene = fog_lights_scene(n, 32)
+        integ = mi.load_dict({"type": "airlight"})
+        mi.render(scene, integrator=integ, spp=1)
+        counts.append(kernel_launches(lambda: mi.render(scene, integrator=integ, spp=1)))
+    assert counts[1] == counts[0], counts
+    assert counts[1] <= 8
+
+
+def _spot_scene(centre_angle_deg):
+    """A spot (cutoff 20 deg, pointing down -z) in fog and a box (half-size 0.15) whose centre lies 2
+    units from it, ``centre_angle_deg`` off its axis, seen by a camera from the side."""
+    a = math.radians(centre_angle_deg)
+    c = [2.0 * math.sin(a), 0.0, -2.0 * math.cos(a)]
+    return mi.load_dict({
+        "type": "scene",
+        "fog": {"type": "homogeneous", "id": "fog", "sigma_t": 0.3, "albedo": 0.9,
+                "phase": {"type": "hg", "g": 0.3}},
+        "sensor": {"type": "perspective", "fov": 50, "medium": {"type": "ref", "id": "fog"},
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 5, -2], target=[0, 0, -2], up=[0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": 32, "height": 32}},
+        "spot": {"type": "spot", "cutoff_angle": 20.0, "beam_width": 15.0,
+                 "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, -1], up=[0, 1, 0]),
+                 "intensity": {"type": "rgb", "value": [20.0, 20.0, 20.0]}},
+        "box": {"type": "cube", "to_world": mi.ScalarTransform4f().translate(c).scale(0.15),
+                "bsdf": {"type": "diffuse"}},
+    })
+
+
+#: centre angle of a box whose bounding ball stays 0.5 deg outside the 20 deg cone
+OUTSIDE = 20.5 + math.degrees(math.asin(0.15 * math.sqrt(3.0) / 2.0))
+
+
+@pytest.mark.parametrize("angle, kept", [(OUTSIDE, False), (20.0, True)])
+def test_spot_culls_only_occluders_outside_its_cone(angle, kept):
+    scene = _spot_scene(angle)
+    integ = mi.load_dict({"type": "airlight"})
+    img = _render(scene, integ)
+    lm = integ.model(scene).lights[0]
+    assert bool(integ.occluders_of(lm).any) == kept
+    uncut = mi.load_dict({"type": "airlight"})
+    uncut.occluders_of = lambda lm: uncut._occluders       # every occluder for every light
+    ref = _render(scene, uncut)
+    assert np.linalg.norm(img - ref) <= 1e-6 * np.linalg.norm(ref)
+    if kept:       # the box (across the cone's edge) shadows part of the beam: culling it would show
+        free = _render(scene, mi.load_dict({"type": "airlight", "shadows": False}))
+        assert np.linalg.norm(free - ref) > 1e-3 * np.linalg.norm(ref)
+
+
+def test_street_lamps_keep_only_the_road():
+    scene = mi.load_file(str(SCENES / "street.xml"), res_x=8, res_y=8)
+    integ = scene.integrator()
+    mi.render(scene, spp=1)
+    for lm in integ.model(scene).lights:
+        occ = integ.occluders_of(lm)
+        assert occ.sampled is None and len(occ.convex) == 1, lm.name   # the poles stand outside every cone
+
+
+def test_cone_test_of_balls_against_sampled_surfaces():
+    rng = np.random.default_rng(3)
+    sphere = rng.normal(size=(4000, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    for _ in range(300):
+        p = rng.normal(size=3)
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        cutoff = rng.uniform(0.05, 1.5)
+        c = rng.normal(size=3) * 2
+        r = rng.uniform(0.01, 0.5)
+        pts = c + r * sphere
+        v = pts - p
+        ang = np.arccos(np.clip(v @ axis / np.linalg.norm(v, axis=1), -1, 1))
+        inside_sampled = bool(np.any(ang <= cutoff)) or np.linalg.norm(c - p) <= r
+        meets = shadows.balls_meet_cone(c[None], np.array([r]), p, axis, cutoff)
+        if inside_sampled:
+            assert meets                                  # never culls a ball that reaches the cone
+        elif not meets:
+            continue
+        else:                                             # kept: within the margin and sampling gap
+            assert np.min(ang) <= cutoff + shadows.CONE_MARGIN + 0.05

@@ -112,6 +112,7 @@ def main(argv=None) -> int:
             dr.detail.malloc_clear_statistics()
             t0 = time.perf_counter()
             fn()
+            dr.sync_thread()        # (LLVM kernels run asynchronously: a phase's time ends here)
             res[key] = {"warmup_s": time.perf_counter() - t0, "times_s": [],
                         "drjit_peak_mib": dr.detail.malloc_watermark(backend) / 2 ** 20}
         for _ in range(args.repeats):
@@ -120,6 +121,7 @@ def main(argv=None) -> int:
                 dr.detail.malloc_clear_statistics()
                 t0 = time.perf_counter()
                 fn()
+                dr.sync_thread()
                 res[key]["times_s"].append(time.perf_counter() - t0)
                 res[key]["drjit_peak_mib"] = max(res[key]["drjit_peak_mib"],
                                                  dr.detail.malloc_watermark(backend) / 2 ** 20)
@@ -166,11 +168,13 @@ def main(argv=None) -> int:
             params.update()
             img = mi.render(scene, params, spp=args.spp)
             dr.eval(img)
+            dr.sync_thread()
             t_b = time.perf_counter()
             loss = dr.mean(dr.square(img - target()), axis=None)
             dr.backward(loss)
             grads = [dr.grad(params[k]) for k in which]
             dr.eval(grads)
+            dr.sync_thread()
             run.backward_s.append(time.perf_counter() - t_b)
             for k in which:
                 dr.disable_grad(params[k])

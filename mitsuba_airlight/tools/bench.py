@@ -391,19 +391,30 @@ def frame_times(scene, integrators: dict, rounds: int, seed: int = 0) -> dict:
     """name -> {median_s, first_s, launches} for ``mi.render(scene, integrator, spp=1)``, interleaved
     rounds; ``launches``: the kernels one frame launches (Dr.Jit's kernel history, after the first
     call: compiled kernels are cached)."""
+    import drjit as dr
     import mitsuba as mi
 
+    def frame(integ):
+        # evaluated and waited for: Dr.Jit launches LLVM kernels asynchronously, and an unsynchronized
+        # frame time measured the previous frame's kernels (the floor then came out slower than
+        # airlight on the street)
+        img = mi.render(scene, integrator=integ, spp=1, seed=seed)
+        dr.eval(img)
+        dr.sync_thread()
+        return img
+
     first, times, launches = {}, {k: [] for k in integrators}, {}
+    dr.sync_thread()
     for k, integ in integrators.items():
         t = time.perf_counter()
-        mi.render(scene, integrator=integ, spp=1, seed=seed)
+        frame(integ)
         first[k] = time.perf_counter() - t
     for k, integ in integrators.items():
-        launches[k] = kernel_launches(lambda: mi.render(scene, integrator=integ, spp=1, seed=seed))
+        launches[k] = kernel_launches(lambda: frame(integ))
     for r in range(rounds):
         for k, integ in integrators.items():
             t = time.perf_counter()
-            mi.render(scene, integrator=integ, spp=1, seed=seed)
+            frame(integ)
             times[k].append(time.perf_counter() - t)
     return {k: {"median_s": float(np.median(times[k])), "first_s": first[k], "times": times[k],
                 "launches": launches[k]} for k in integrators}

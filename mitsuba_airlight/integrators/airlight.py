@@ -150,8 +150,7 @@ class AirlightIntegrator(AnalyticBase):
         grey = mm.grey()
         st = spectrum_channels(sigma_t)
         med = dual.Medium([st[0]] if grey else st, spectrum_channels(sigma_s))
-        if len(mm.lights) == 1 and not mm.lights[0].is_spot and self.light_cutoff <= 0 and not self.shadowed(mm.lights[0]) \
-                and not mm.lit_through(mm.lights[0]):
+        if self._single_point(mm):
             lm = mm.lights[0]
             return dr.select(active, self.light_radiance(mm, lm, o, d, [(t_a, t_b)], wavelengths,
                                                          active, med), 0.0)
@@ -177,6 +176,19 @@ class AirlightIntegrator(AnalyticBase):
             self._add_light(total, mm, lm, *_stacked(pieces, n), o, d, wavelengths, med)
         return dr.select(active, total, 0.0)
 
+    def traces_without_host_reads(self, model) -> bool:
+        """Every light of every medium goes through a light loop or the single point light's direct
+        kernel: the per-light kernels compact their rays (the count is read back)."""
+        if not model.lights or mi.is_spectral or getattr(self, "_gradients", True):
+            return False
+        return all(not mm.lights or self._single_point(mm) or not self._light_groups(mm)[1] for mm in model.media)
+
+    def _single_point(self, mm) -> bool:
+        """One point light, no culling, no occluder, a path inside the medium: its own direct kernel."""
+        lm = mm.lights[0]
+        return len(mm.lights) == 1 and not lm.is_spot and self.light_cutoff <= 0 and not self.shadowed(lm) \
+            and not mm.lit_through(lm)
+
     # -- the light loop: one traced kernel for all lights of a kind --
     def _light_loops(self, mm, wavelengths):
         """The lights of ``mm`` split into groups that one symbolic loop serves (lights of one kind:
@@ -187,6 +199,10 @@ class AirlightIntegrator(AnalyticBase):
         loops in reverse mode only by storing every iteration's state)."""
         if not self.loops_lights(wavelengths):
             return [], list(mm.lights)
+        return self._light_groups(mm)
+
+    def _light_groups(self, mm):
+        """:meth:`_light_loops` where loops are allowed: (groups, singles)."""
         groups, singles = {}, []
         for lm in mm.lights:
             occ = self.occluders_of(lm) if self.shadowed(lm) else None

@@ -65,6 +65,42 @@ class AnalyticBase(mi.SamplingIntegrator):
             self._light_occluders = {id(lm): self._occluders.for_light(*cone, rest_now=now)
                                      for lm, cone in zip(self._model.lights, self._model.host_cones())}
 
+    def prepare_frame(self, scene):
+        """A context for one frame traced without reading anything back to the host (``dr.freeze``
+        records such a frame once and replays it, :mod:`mitsuba_airlight.tools.frames`): the scene
+        model validated and its host values held (:meth:`SceneModel.hold_host_values`), the occluders
+        and each light's share of them read. Yields the key of everything the traced frame depends on
+        beyond the Dr.Jit values of the scene (a new key means a new recording), or None when this
+        frame cannot be traced without host reads (:meth:`traces_without_host_reads`)."""
+        import contextlib
+
+        @contextlib.contextmanager
+        def frame():
+            model = self.model(scene)
+            with model.hold_host_values() as held:
+                self._gradients = tracks_gradients(mi.traverse(scene))
+                self._refresh_occluders()
+                key = (held, tuple(self._occluder_key(lm) for lm in model.lights))
+                self._prepared = self.traces_without_host_reads(model)
+                try:
+                    yield key if self._prepared else None
+                finally:
+                    self._prepared = False
+        return frame()
+
+    def _occluder_key(self, lm):
+        """What the traced frame takes of light ``lm``'s occluders: their kinds and geometry (literals
+        in the kernel) and whether sampled visibility is left."""
+        if not self.shadowed(lm):
+            return ()
+        occ = self.occluders_of(lm)
+        return (tuple((c.kind, c.faces, c.sphere, c.tube) for c in occ.convex), occ.sampled is not None)
+
+    def traces_without_host_reads(self, model) -> bool:
+        """Whether a prepared frame of this scene is traced without host reads (the subclass knows
+        its paths; by default: no)."""
+        return False
+
     def occluders_of(self, lm):
         """The occluders that can shadow light ``lm`` (:meth:`shadows.Occluders.for_light`: a spot
         only meets those in its cone), for its pose at the last ``render()`` (read again at each:
@@ -141,8 +177,9 @@ class AnalyticBase(mi.SamplingIntegrator):
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         # Build and validate the scene model before tracing: doing it inside the first sample()
         # call changed that trace (host reads mid-trace), so render 2 compiled a second kernel.
-        # (Mitsuba's render(scene, index) calls render(scene, sensor) back: prepare once)
-        if not getattr(self, "_in_render", False):
+        # (Mitsuba's render(scene, index) calls render(scene, sensor) back: prepare once; a frame
+        # prepared by prepare_frame() reads nothing back here)
+        if not getattr(self, "_in_render", False) and not getattr(self, "_prepared", False):
             self.model(scene)
             self._refresh_occluders()
         self._in_render = True
@@ -263,8 +300,8 @@ class AnalyticBase(mi.SamplingIntegrator):
         walk: surface direct lighting.
         """
         model = self.model(scene)
-        if not getattr(self, "_fresh", False):     # called directly, not through render()
-            self._refresh_occluders()
+        if not getattr(self, "_fresh", False) and not getattr(self, "_prepared", False):
+            self._refresh_occluders()              # called directly, not through render()
         self._fresh = False
         self._gradients = tracks_gradients(mi.traverse(scene))
         # re-validate parameters that params.update() may have changed

@@ -47,6 +47,27 @@ def _values(x) -> np.ndarray:
         return np.atleast_1d(np.asarray(x, dtype=float)).ravel()
 
 
+#: host values held for a frame (``SceneModel.hold_host_values``): (id(model object), name) -> value;
+#: None when not held (every call reads the plugins' current parameters)
+_HELD = None
+
+
+def _host_value(fn):
+    """A model method that reads a parameter back to the host: while a frame holds the host values
+    (:meth:`SceneModel.hold_host_values`) it returns the value read when the hold began. A frozen
+    Dr.Jit recording (``dr.freeze``) may not read evaluated variables, and a held value is part of
+    the recording's key (``AnalyticBase.prepare_frame``)."""
+    def read(self):
+        if _HELD is None:
+            return fn(self)
+        key = (id(self), fn.__name__)
+        if key not in _HELD:
+            _HELD[key] = fn(self)
+        return _HELD[key]
+    read.__name__, read.__doc__ = fn.__name__, fn.__doc__
+    return read
+
+
 def _is_null_bsdf(bsdf) -> bool:
     # Mitsuba 3.9.1 names it "Null" (the check for "NullBSDF" alone never matched); a "mask" BSDF
     # also has a null lobe but is partly opaque: not a pure pass-through
@@ -76,6 +97,7 @@ class MediumModel:
         return self.medium.phase_function()
 
     @property
+    @_host_value
     def isotropic(self) -> bool:
         """An isotropic phase function, or HG with g = 0 that is not being differentiated: both take
         the exact isotropic path (HG at g = 0 is 1/4pi; its degree-K residual fit would only add error)."""
@@ -87,6 +109,7 @@ class MediumModel:
             return not dr.grad_enabled(g) and float(_values(g)[0]) == 0.0
         return False
 
+    @_host_value
     def hg_g(self) -> Optional[float]:
         """HG asymmetry as a Python float, None for other phases."""
         if self.phase.class_name() != HG:
@@ -102,6 +125,7 @@ class MediumModel:
     def params(self):
         return mi.traverse(self.medium)
 
+    @_host_value
     def grey(self) -> bool:
         """σ_t equal in every channel (and not differentiated per channel): Ei terms once."""
         p = self.params()
@@ -112,6 +136,8 @@ class MediumModel:
         return bool(np.all(v == v[0]))
 
     def validate(self) -> None:
+        if _HELD is not None:       # validated when the frame's host values were read
+            return
         m = self.medium
         if not m.is_homogeneous() or m.class_name() != "HomogeneousMedium":
             raise SceneError(
@@ -188,6 +214,7 @@ class LightModel:
     def spot_axis(self):
         return dr.normalize(self.params()["to_world"] @ mi.Vector3f(0, 0, 1))
 
+    @_host_value
     def spot_angles(self):
         """(cutoff, beam) in radians, as Python floats."""
         p = self.params()
@@ -202,6 +229,8 @@ class LightModel:
         return p, _values(self.spot_axis()), self.spot_angles()[0]
 
     def validate(self) -> None:
+        if _HELD is not None:
+            return
         if self.is_spot:
             cutoff, beam = self.spot_angles()
             if beam > cutoff:
@@ -253,6 +282,8 @@ class LightModel:
         """(cutoff, beam) in radians as opaque arrays: every spot light then traces the same
         kernel (one compilation for all lights of a kind, see AirlightIntegrator)."""
         angles = self.spot_angles()
+        if _HELD is not None:       # (a frozen recording may not use arrays made before it)
+            return tuple(dr.opaque(mi.Float, a) for a in angles)
         cached = self.__dict__.get("_opaque_angles")
         if cached is None or cached[0] != angles:   # (creating them launches a kernel each)
             cached = self.__dict__["_opaque_angles"] = (angles, tuple(dr.opaque(mi.Float, a) for a in angles))
@@ -614,6 +645,29 @@ class SceneModel:
         if exact not in cache:
             cache[exact] = Occluders.of(self.scene, exact)
         return cache[exact]
+
+    def hold_host_values(self):
+        """A context in which every host read of the model (:func:`_host_value`) returns the value read
+        on entry, after validating every medium and light: a frame traced inside reads nothing back
+        (what ``dr.freeze`` requires). Yields the held values' key (hashable)."""
+        import contextlib
+
+        @contextlib.contextmanager
+        def hold():
+            global _HELD
+            for obj in self.media + self.lights:
+                obj.validate()
+            _HELD = {}
+            try:
+                for mm in self.media:
+                    mm.grey(), mm.isotropic, mm.hg_g()
+                for lm in self.lights:
+                    if lm.is_spot:
+                        lm.spot_angles()
+                yield tuple(sorted((k, repr(v)) for k, v in _HELD.items()))
+            finally:
+                _HELD = None
+        return hold()
 
     def host_cones(self) -> list:
         """:meth:`LightModel.host_cone` of every light, read in one batch (two kernels, not two per

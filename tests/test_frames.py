@@ -1,0 +1,99 @@
+"""Frozen frames (mitsuba_airlight/tools/frames.py): ``dr.freeze`` replays of an airlight frame.
+
+Checked: a replayed frame equals ``mi.render`` of the same scene (point light, spot with an occluder,
+many spots, tubes in closed form); parameters that are Dr.Jit values (a light's intensity and
+position, the medium's sigma_t) change the replayed image as they change the rendered one without a
+new recording; a change the traced kernel depends on in Python (a spot turned so that an occluder
+enters its cone, HG g across a peak-split rung) records again and is still right; scenes the
+integrator cannot trace without host reads (a light path through another medium: per-light kernels
+with compaction) fall back to ``mi.render``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import mitsuba_airlight
+
+mitsuba_airlight.register("llvm_ad_rgb")
+
+from mitsuba_airlight.tools.frames import FrozenFrames  # noqa: E402
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+
+
+def _plain(scene, integ, seed):
+    return np.array(mi.render(scene, integrator=integ, spp=1, seed=seed))
+
+
+def _close(a, b):
+    return np.abs(a - b).max() <= 1e-5 * max(np.abs(b).max(), 1e-30)
+
+
+@pytest.mark.parametrize("name", ["hg_halo", "spot_floor", "street", "shafts_street"])
+def test_replayed_frames_equal_rendered_frames(name):
+    scene = mi.load_file(str(SCENES / f"{name}.xml"), res_x=32, res_y=32, spp=1)
+    integ = mi.load_dict({"type": "airlight"})
+    frames = FrozenFrames(scene, integ)
+    for seed in range(4):
+        img = np.array(frames(seed))
+        assert frames.frozen == (name != "shafts_street")     # its lamps sit inside hoods: sampled
+        assert np.all(np.isfinite(img)) and _close(img, _plain(scene, integ, seed))
+    assert frames.recordings <= 2
+
+
+def _spot_scene():
+    return mi.load_file(str(SCENES / "spot_floor.xml"), res_x=32, res_y=32, spp=1)
+
+
+def test_parameter_values_replay_without_recording_again():
+    scene = _spot_scene()
+    integ = mi.load_dict({"type": "airlight"})
+    frames = FrozenFrames(scene, integ)
+    frames(0), frames(1)
+    n = frames.recordings
+    params = mi.traverse(scene)
+    light = [k for k in params.keys() if k.endswith("intensity.value")][0]
+    medium = [k for k in params.keys() if k.endswith("sigma_t.value.value")][0]
+    pose = [k for k in params.keys() if k.endswith(".to_world") and k.split(".")[0] == light.split(".")[0]][0]
+    before = np.array(frames(2))
+    params[light] = params[light] * 2.0
+    params[medium] = params[medium] * 1.5
+    T = mi.Transform4f(params[pose])
+    params[pose] = mi.Transform4f().translate([0.05, 0.0, 0.0]) @ T
+    params.update()
+    after = np.array(frames(2))
+    assert frames.frozen and frames.recordings == n
+    assert not _close(after, before)
+    assert _close(after, _plain(scene, integ, 2))
+
+
+def test_python_level_changes_record_again():
+    scene = _spot_scene()
+    integ = mi.load_dict({"type": "airlight"})
+    frames = FrozenFrames(scene, integ)
+    frames(0), frames(1)
+    n = frames.recordings
+    params = mi.traverse(scene)
+    g = [k for k in params.keys() if k.endswith("phase_function.g")]
+    if g:
+        params[g[0]] = 0.9 if abs(float(params[g[0]][0])) < 0.5 else 0.1   # across G_SPLIT: a new plan
+    angle = [k for k in params.keys() if k.endswith("cutoff_angle")][0]
+    params[angle] = float(params[angle]) * 0.9 if not dr.is_array_v(params[angle]) else params[angle] * 0.9
+    params.update()
+    img = np.array(frames(2))
+    assert frames.frozen and frames.recordings > n
+    assert _close(img, _plain(scene, integ, 2))
+
+
+def test_scenes_traced_with_host_reads_fall_back_to_render():
+    scene = mi.load_file(str(SCENES / "fog_tank.xml"), res_x=24, res_y=24, spp=1)
+    integ = mi.load_dict({"type": "airlight"})
+    frames = FrozenFrames(scene, integ)
+    img = np.array(frames(0))
+    assert not frames.frozen and frames.recordings == 0
+    assert _close(img, _plain(scene, integ, 0))

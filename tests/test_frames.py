@@ -46,17 +46,17 @@ def test_replayed_frames_equal_rendered_frames(name):
     assert frames.recordings <= 2
 
 
-def _spot_scene():
-    return mi.load_file(str(SCENES / "spot_floor.xml"), res_x=32, res_y=32, spp=1)
-
-
-def test_parameter_values_replay_without_recording_again():
-    scene = _spot_scene()
+def _recorded_spot_scene():
+    """spot_floor with its frames recorded: (scene, integrator, frames, recordings, parameters)."""
+    scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=32, res_y=32, spp=1)
     integ = mi.load_dict({"type": "airlight"})
     frames = FrozenFrames(scene, integ)
     frames(0), frames(1)
-    n = frames.recordings
-    params = mi.traverse(scene)
+    return scene, integ, frames, frames.recordings, mi.traverse(scene)
+
+
+def test_parameter_values_replay_without_recording_again():
+    scene, integ, frames, n, params = _recorded_spot_scene()
     light = [k for k in params.keys() if k.endswith("intensity.value")][0]
     medium = [k for k in params.keys() if k.endswith("sigma_t.value.value")][0]
     pose = [k for k in params.keys() if k.endswith(".to_world") and k.split(".")[0] == light.split(".")[0]][0]
@@ -73,12 +73,7 @@ def test_parameter_values_replay_without_recording_again():
 
 
 def test_python_level_changes_record_again():
-    scene = _spot_scene()
-    integ = mi.load_dict({"type": "airlight"})
-    frames = FrozenFrames(scene, integ)
-    frames(0), frames(1)
-    n = frames.recordings
-    params = mi.traverse(scene)
+    scene, integ, frames, n, params = _recorded_spot_scene()
     g = [k for k in params.keys() if k.endswith("phase_function.g")]
     if g:
         params[g[0]] = 0.9 if abs(float(params[g[0]][0])) < 0.5 else 0.1   # across G_SPLIT: a new plan

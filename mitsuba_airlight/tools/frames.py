@@ -53,4 +53,6 @@ class FrozenFrames:
             self.frozen = key is not None
             if not self.frozen:
                 return mi.render(self.scene, integrator=self.integrator, spp=self.spp, seed=seed)
-            return self._fn(self.scene, dr.opaque(mi.UInt32, seed), key)   # (a literal seed: a new recording)
+            # (Dr.Jit 1.5 aborts the process when a recording meets the kernel history's host callback)
+            with dr.scoped_set_flag(dr.JitFlag.KernelHistory, False):
+                return self._fn(self.scene, dr.opaque(mi.UInt32, seed), key)   # (a literal seed: a new recording)

@@ -7,9 +7,16 @@ new recording; a change the traced kernel depends on in Python (a spot turned so
 enters its cone, HG g across a peak-split rung) records again and is still right; scenes the
 integrator cannot trace without host reads (a light path through another medium: per-light kernels
 with compaction) fall back to ``mi.render``.
+
+Each test runs in a fresh process (:func:`fresh`): Dr.Jit records a frame only when the instances its
+virtual calls may reach are all inputs of the frozen function, which other scenes alive in the
+process break (the recording then fails, and FrozenFrames renders plainly), and Dr.Jit 1.5 was seen
+to abort the process while recording after many scenes had been loaded in it.
 """
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import drjit as dr
@@ -26,6 +33,13 @@ from mitsuba_airlight.tools.frames import FrozenFrames  # noqa: E402
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 
+def fresh(body: str, *args):
+    """Run ``body(*args)`` (a function of this module) in a new Python process; fail with its output."""
+    code = f"import test_frames as t; t.{body}(*{args!r})"
+    out = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parent, capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-4000:]
+
+
 def _plain(scene, integ, seed):
     return np.array(mi.render(scene, integrator=integ, spp=1, seed=seed))
 
@@ -36,14 +50,20 @@ def _close(a, b):
 
 @pytest.mark.parametrize("name", ["hg_halo", "spot_floor", "street", "shafts_street"])
 def test_replayed_frames_equal_rendered_frames(name):
+    fresh("replayed_frames_equal_rendered_frames", name)
+
+
+def replayed_frames_equal_rendered_frames(name):
     scene = mi.load_file(str(SCENES / f"{name}.xml"), res_x=32, res_y=32, spp=1)
     integ = mi.load_dict({"type": "airlight"})
     frames = FrozenFrames(scene, integ)
-    for seed in range(4):
-        img = np.array(frames(seed))
-        assert frames.frozen == (name != "shafts_street")     # its lamps sit inside hoods: sampled
-        assert np.all(np.isfinite(img)) and _close(img, _plain(scene, integ, seed))
+    imgs = [np.array(frames(seed)) for seed in range(4)]
+    assert frames.frozen == (name != "shafts_street")     # its lamps sit inside hoods: sampled
+    # (the first two frames record: the first render allocates the film's arrays; a plain render
+    # in between would do so again)
     assert frames.recordings <= 2
+    for seed, img in enumerate(imgs):
+        assert np.all(np.isfinite(img)) and _close(img, _plain(scene, integ, seed))
 
 
 def _recorded_spot_scene():
@@ -56,6 +76,10 @@ def _recorded_spot_scene():
 
 
 def test_parameter_values_replay_without_recording_again():
+    fresh("parameter_values_replay_without_recording_again")
+
+
+def parameter_values_replay_without_recording_again():
     scene, integ, frames, n, params = _recorded_spot_scene()
     light = [k for k in params.keys() if k.endswith("intensity.value")][0]
     medium = [k for k in params.keys() if k.endswith("sigma_t.value.value")][0]
@@ -73,6 +97,10 @@ def test_parameter_values_replay_without_recording_again():
 
 
 def test_python_level_changes_record_again():
+    fresh("python_level_changes_record_again")
+
+
+def python_level_changes_record_again():
     scene, integ, frames, n, params = _recorded_spot_scene()
     g = [k for k in params.keys() if k.endswith("phase_function.g")]
     if g:
@@ -86,6 +114,10 @@ def test_python_level_changes_record_again():
 
 
 def test_scenes_traced_with_host_reads_fall_back_to_render():
+    fresh("scenes_traced_with_host_reads_fall_back_to_render")
+
+
+def scenes_traced_with_host_reads_fall_back_to_render():
     scene = mi.load_file(str(SCENES / "fog_tank.xml"), res_x=24, res_y=24, spp=1)
     integ = mi.load_dict({"type": "airlight"})
     frames = FrozenFrames(scene, integ)

@@ -513,10 +513,6 @@ def test_reverse_pass_is_one_adjoint_kernel():
     assert broadcast.deferred is None       # (only set while render_backward traces the radiance)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15: airlight.segment_radiance uses the width-1 sigma_s/sigma_t "
-                   "of a direct get_scattering_coefficients call (commit 49b0765) without scene.broadcast: "
-                   "one reduction kernel per use in reverse mode (hg_halo 256x256: ~90 kernels, 20-70x the "
-                   "primal; spot scenes abort in Dr.Jit)")
 def test_reverse_pass_medium_coefficients_not_reduced_per_use():
     scene = _halo()
     params = mi.traverse(scene)

@@ -8,8 +8,8 @@ import mitsuba as mi
 from mitsuba_airlight.core import dual
 from mitsuba_airlight.core.light import LitLight
 from mitsuba_airlight.model import shadows
-from mitsuba_airlight.model.scene import (SceneError, light_spec, medium_coefficients, spectrum_channels,
-                                          spectrum_from_channels, stack_lights)
+from mitsuba_airlight.model.scene import (SceneError, broadcast, light_spec, medium_coefficients,
+                                          spectrum_channels, spectrum_from_channels, stack_lights)
 from mitsuba_airlight.integrators.common import AnalyticBase
 from mitsuba_airlight.model.lanes import compacted as _compacted, gathered
 
@@ -147,6 +147,9 @@ class AirlightIntegrator(AnalyticBase):
     def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active, sampler=None):
         """Single scattering from the lights of medium ``mm`` along [t_a, t_b] of ray (o, d)."""
         sigma_s, sigma_t = medium_coefficients(mm.medium, o, wavelengths, active)  # a direct call, no vcall
+        # widened once (the direct call returns the width-1 parameters): in reverse mode each use of a
+        # width-1 value is a reduction kernel of its own (~90 per pass on hg_halo; spot scenes aborted)
+        sigma_s, sigma_t = broadcast(sigma_s, dr.width(o)), broadcast(sigma_t, dr.width(o))
         grey = mm.grey()
         st = spectrum_channels(sigma_t)
         med = dual.Medium([st[0]] if grey else st, spectrum_channels(sigma_s))

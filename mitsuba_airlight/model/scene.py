@@ -253,7 +253,9 @@ class LightModel:
             I = self.intensity_toward(p + mi.Vector3f(1, 0, 0), wavelengths, active, False)
             return LightParams(broadcast(p, width), broadcast(I, width))
         axis = broadcast(self.spot_axis(), width)
-        I0 = broadcast(self.intensity_toward(p + axis, wavelengths, active, False), width)
+        # queried at the width-1 axis: at the widened one Mitsuba's emitter broadcast the intensity per
+        # channel, and a spot's reverse-mode adjoint split into four kernels
+        I0 = broadcast(self.intensity_toward(p + self.spot_axis(), wavelengths, active, False), width)
         cutoff, beam = self.spot_angles_opaque()
         return LightParams(broadcast(p, width), I0, axis, cutoff, beam)
 

@@ -462,7 +462,6 @@ def choose_cutoff(scene_path, args) -> tuple[float, list]:
 
 def run_targets(args, results: dict) -> list[dict]:
     import mitsuba as mi
-    from mitsuba_airlight.tools.frames import FrozenFrames
 
     R = args.target_res
     rows = []
@@ -489,13 +488,7 @@ def run_targets(args, results: dict) -> list[dict]:
             integs["airlight_noshadow"] = mi.load_dict({"type": "airlight", "shadows": False})
         log(f"[targets] {name} {R}x{R}")
         scene = _load(name, (R, R))
-        integs["airlight_frozen"] = FrozenFrames(scene, integs["airlight"])
         ft = frame_times(scene, integs, rounds)
-        fz = integs["airlight_frozen"]
-        frozen = (f"; frozen frames (tools.frames, no Python tracing) "
-                  f"{fmt_t(ft['airlight_frozen']['median_s'])}, "
-                  f"{ft['airlight_frozen']['median_s'] / ft['floor']['median_s']:.2f}× floor"
-                  if fz.frozen else "; not frozen (per-light kernels)")
         ratio = ft["airlight"]["median_s"] / ft["floor"]["median_s"]
         extra = ""
         if "airlight_cut" in ft:
@@ -508,7 +501,7 @@ def run_targets(args, results: dict) -> list[dict]:
                      "note": (f"floor {fmt_t(ft['floor']['median_s'])} ({ft['floor']['launches']} launches), "
                               f"airlight {fmt_t(ft['airlight']['median_s'])} ({ft['airlight']['launches']} "
                               f"launches per frame; first call "
-                              f"{fmt_t(ft['airlight']['first_s'])}){frozen}{extra}" + (f"; {note}" if note else ""))})
+                              f"{fmt_t(ft['airlight']['first_s'])}){extra}" + (f"; {note}" if note else ""))})
     if not args.target_scenes or "hg_halo" in args.target_scenes:
         log(f"[targets] hg_halo reduced vs unreduced {R}x{R}")
         scene = _load("hg_halo", (R, R))

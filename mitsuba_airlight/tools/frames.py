@@ -12,8 +12,9 @@ records the frame again; everything else replays.
 
 Frames the integrator cannot trace without reading back to the host (per-light kernels with ray
 compaction: sampled visibility, light paths through other media; gradients tracked; spectral
-variants) are rendered by plain ``mi.render``; :attr:`FrozenFrames.frozen` says which way the last
-frame went.
+variants) are rendered by plain ``mi.render``, and so are those Dr.Jit fails to record (a virtual
+call whose instances it does not find among the inputs: :attr:`FrozenFrames.unfrozen_because`);
+:attr:`FrozenFrames.frozen` says which way the last frame went.
 
     >>> frames = FrozenFrames(scene)           # scene rendered by airlight
     >>> img = frames(seed=0)                   # records
@@ -35,6 +36,8 @@ class FrozenFrames:
         self.integrator = integrator if integrator is not None else scene.integrator()
         self.spp = int(spp)
         self.frozen = False
+        #: why frames of this scene are not frozen, where Dr.Jit failed to record one (its message)
+        self.unfrozen_because = None
         self._fn = dr.freeze(self._frame, warn_after=16)
 
     def _frame(self, scene, seed, key):
@@ -50,9 +53,16 @@ class FrozenFrames:
             self.frozen = False
             return mi.render(self.scene, integrator=self.integrator, spp=self.spp, seed=seed)
         with prepare(self.scene) as key:
-            self.frozen = key is not None
-            if not self.frozen:
-                return mi.render(self.scene, integrator=self.integrator, spp=self.spp, seed=seed)
-            # (Dr.Jit 1.5 aborts the process when a recording meets the kernel history's host callback)
-            with dr.scoped_set_flag(dr.JitFlag.KernelHistory, False):
-                return self._fn(self.scene, dr.opaque(mi.UInt32, seed), key)   # (a literal seed: a new recording)
+            self.frozen = key is not None and self.unfrozen_because is None
+            if self.frozen:
+                try:
+                    # (Dr.Jit 1.5 aborts the process when a recording meets the kernel history's
+                    # host callback; a literal seed would record every frame anew)
+                    with dr.scoped_set_flag(dr.JitFlag.KernelHistory, False):
+                        return self._fn(self.scene, dr.opaque(mi.UInt32, seed), key)
+                except RuntimeError as e:        # Dr.Jit could not record this scene's frame
+                    if "record" not in str(e):
+                        raise
+                    self.unfrozen_because = str(e).splitlines()[0]
+                    self.frozen = False
+        return mi.render(self.scene, integrator=self.integrator, spp=self.spp, seed=seed)

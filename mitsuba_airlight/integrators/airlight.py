@@ -74,9 +74,11 @@ class AirlightIntegrator(AnalyticBase):
        - |bool|
        - Shadows of convex occluders in closed form, exact to float32 with no visibility query: closed
          convex meshes (boxes, also those Mitsuba merges into one mesh), convex planar meshes
-         (rectangles) and spheres, up to 16 per scene (``mitsuba_airlight.model.shadow_volumes``).
-         Other shapes (disks, cylinders, non-convex meshes), and all shapes when false, are found by
-         sampled visibility (``shadow_samples``, ``shadow_refine``). (Default: |true|)
+         (rectangles), spheres, and cylinders (open tubes) for lights beside them, up to 16 per light
+         (``mitsuba_airlight.model.shadow_volumes``). Other shapes (disks, non-convex meshes, tubes a
+         light looks into), and all shapes when false, are found by sampled visibility
+         (``shadow_samples``, ``shadow_refine``). Each spot only meets the occluders in its cone.
+         (Default: |true|)
 
      * - shadow_samples
        - |int|

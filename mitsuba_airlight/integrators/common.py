@@ -385,7 +385,7 @@ def surface_direct(scene, model, si, medium, active, crossings, loop: bool = Fal
                              lambda i, total: i < len(model.lights), body, label="airlight surface lights")[1]
     total = mi.Spectrum(0.0)
     for lm in model.lights:
-        total += _surface_light(scene, lm.light_params(si.wavelengths, active, width), si, bsdf, ctx, medium,
+        total += _surface_light(scene, lm.light_params(si.wavelengths, width), si, bsdf, ctx, medium,
                                 active, crossings)
     return total
 

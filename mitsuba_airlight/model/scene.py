@@ -8,7 +8,7 @@ at every render, reads the *current* parameter values from the plugins themselve
 Per-ray helpers used by all integrators: :func:`medium_coefficients` (σ_s, σ_t of a medium pointer),
 :meth:`LightModel.spec` (one light as the core's :class:`~mitsuba_airlight.core.light.LightSpec`: phase
 function × light intensity through Mitsuba's own ``eval_pdf`` and ``sample_direction``, the spot's cones,
-the fit plan), :meth:`LightModel.intensity_fn`, :func:`phase_fn` and :func:`transmittance` (along a
+the fit plan), :meth:`LightModel.light_params`, :func:`phase_fn` and :func:`transmittance` (along a
 segment crossing null-BSDF medium boundaries, as many as the plugin's ``max_crossings``). Direct
 lighting of surfaces (``surface_direct``) is in ``integrators.common``.
 """
@@ -244,25 +244,20 @@ class LightModel:
                 raise SceneError(f"airlight: spot light {self.name} is textured ({extra[0]}); only "
                                  f"untextured spot lights are supported analytically")
 
-    def light_params(self, wavelengths, active=True, width: int = 1) -> "LightParams":
+    def light_params(self, wavelengths, width: int = 1) -> "LightParams":
         """The light's current parameters for a batch of ``width`` rays (:class:`LightParams`): the
-        intensity spectrum from Mitsuba's own ``sample_direction`` (on the axis), widened once
-        (:func:`broadcast`)."""
+        intensity spectrum from Mitsuba's own ``sample_direction`` (on the axis), queried once (width
+        1, unmasked) and widened once (:func:`broadcast`)."""
         p = self.position()
         if not self.is_spot:
-            I = self.intensity_toward(p + mi.Vector3f(1, 0, 0), wavelengths, active, False)
+            I = self.intensity_toward(p + mi.Vector3f(1, 0, 0), wavelengths, True, False)
             return LightParams(broadcast(p, width), broadcast(I, width))
         axis = broadcast(self.spot_axis(), width)
         # queried at the width-1 axis: at the widened one Mitsuba's emitter broadcast the intensity per
         # channel, and a spot's reverse-mode adjoint split into four kernels
-        I0 = broadcast(self.intensity_toward(p + self.spot_axis(), wavelengths, active, False), width)
+        I0 = broadcast(self.intensity_toward(p + self.spot_axis(), wavelengths, True, False), width)
         cutoff, beam = self.spot_angles_opaque()
         return LightParams(broadcast(p, width), I0, axis, cutoff, beam)
-
-    def intensity_fn(self, wavelengths, active=True, width: int = 1):
-        """``wl -> I(wl)``: the radiant intensity toward the unit direction ``wl`` (light -> x)
-        (:meth:`LightParams.intensity`). ``width``: the ray count (see :func:`broadcast`)."""
-        return self.light_params(wavelengths, active, width).intensity
 
     def intensity_toward(self, x, wavelengths, active=True, pose_grad: bool = True):
         """Radiant intensity (W/sr) of the light toward point x (falloff included).
@@ -326,7 +321,7 @@ class LightModel:
         """This light in medium ``mm`` as the core's :class:`~mitsuba_airlight.core.light.LightSpec`
         for a batch of ``width`` rays of direction ``d`` (:func:`light_spec` of its
         :meth:`light_params`)."""
-        return light_spec(self.light_params(wavelengths, active, width), self.has_beam_edge, mm, d,
+        return light_spec(self.light_params(wavelengths, width), self.has_beam_edge, mm, d,
                           wavelengths, active, degree, reduced, transmit, crossings)
 
 

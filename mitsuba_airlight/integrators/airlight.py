@@ -275,7 +275,8 @@ class AirlightIntegrator(AnalyticBase):
             t0, t1 = (dr.gather(type(t), t, idx) for t in (t_in, t_out))
             L = mi.Spectrum(self.light_radiance(mm, lm, gather(o), gather(d), [(t0, t1)], wl, mi.Bool(True), sub))
         dr.scatter_reduce(dr.ReduceOp.Add, total, L if n_lit else dr.detach(L), ray, keep)
-        dr.eval(total)
+        if not dr.grad_enabled(L):      # (in a derivative pass the adjoint kernel recomputes it anyway)
+            dr.eval(total)
 
     def light_bound(self, mm, prm, geo, o, med):
         """Upper bound of one light's single scattering along the whole ray line:

@@ -11,7 +11,7 @@ from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.scene import (SceneError, broadcast, light_spec, medium_coefficients,
                                           spectrum_channels, spectrum_from_channels, stack_lights)
 from mitsuba_airlight.integrators.common import AnalyticBase
-from mitsuba_airlight.model.lanes import compacted as _compacted, gathered
+from mitsuba_airlight.model.lanes import compacted as _compacted, gathered, loop_sum
 
 
 def _stacked(pieces, n):
@@ -229,9 +229,8 @@ class AirlightIntegrator(AnalyticBase):
         convex = occ.convex if occ is not None else []
         setups = [c.setup(stack.p) for c in convex]
         dr.eval(setups)
-        M = len(lights)
 
-        def body(i, total):
+        def light(i):
             prm = stack.gather(i)
             spec = light_spec(prm, beam_edge, mm, d, wavelengths, True, self.degree, self.reduced)
             geo = spec.geometry(o, d)
@@ -248,12 +247,9 @@ class AirlightIntegrator(AnalyticBase):
                                                  t_in, t_out)))
             else:
                 pieces = [(t_in, t_out, mi.Bool(True))]
-            return i + 1, total + _sum_pieces(pieces, reach, lambda a, b: self._piece(med, lit, a, b))
+            return _sum_pieces(pieces, reach, lambda a, b: self._piece(med, lit, a, b))
 
-        i = dr.zeros(mi.UInt32, dr.width(o))
-        _, total = dr.while_loop((i, dr.zeros(mi.Spectrum, dr.width(o))), lambda i, total: i < M, body,
-                                 label="airlight lights")
-        return total
+        return loop_sum(len(lights), dr.width(o), light, "airlight lights")
 
     @staticmethod
     def _piece(med, lit, a, b):
@@ -318,9 +314,5 @@ def _sum_pieces(pieces, reach, integrate):
             out = dr.select(j == s, pc[k], out)
         return out
 
-    def body(j, acc):
-        return j + 1, acc + one(pick(j, 0), pick(j, 1), pick(j, 2))
-
-    j = dr.zeros(mi.UInt32, dr.width(reach))
-    return dr.while_loop((j, dr.zeros(mi.Spectrum, dr.width(reach))), lambda j, acc: j < len(pieces), body,
-                         label="airlight lit pieces")[1]
+    return loop_sum(len(pieces), dr.width(reach), lambda j: one(pick(j, 0), pick(j, 1), pick(j, 2)),
+                    "airlight lit pieces")

@@ -13,6 +13,7 @@ import drjit as dr
 import mitsuba as mi
 
 from mitsuba_airlight.model import shadows
+from mitsuba_airlight.model.lanes import loop_sum
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
                                           _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
 
@@ -303,7 +304,8 @@ class AnalyticBase(mi.SamplingIntegrator):
         if not getattr(self, "_fresh", False) and not getattr(self, "_prepared", False):
             self._refresh_occluders()              # called directly, not through render()
         self._fresh = False
-        self._gradients = tracks_gradients(mi.traverse(scene))
+        if not getattr(self, "_prepared", False):  # (prepare_frame read it for this frame)
+            self._gradients = tracks_gradients(mi.traverse(scene))
         # re-validate parameters that params.update() may have changed
         for obj in model.media + model.lights:
             obj.validate()
@@ -376,13 +378,9 @@ def surface_direct(scene, model, si, medium, active, crossings, loop: bool = Fal
     width = dr.width(si.p)
     if loop and len(model.lights) > 1:
         stack = stack_lights(model.lights, si.wavelengths, as_spots=True)
-
-        def body(i, total):
-            return i + 1, total + _surface_light(scene, stack.gather(i), si, bsdf, ctx, medium, active, crossings,
-                                                 branch=True)
-
-        return dr.while_loop((dr.zeros(mi.UInt32, width), dr.zeros(mi.Spectrum, width)),
-                             lambda i, total: i < len(model.lights), body, label="airlight surface lights")[1]
+        return loop_sum(len(model.lights), width,
+                        lambda i: _surface_light(scene, stack.gather(i), si, bsdf, ctx, medium, active, crossings,
+                                                 branch=True), "airlight surface lights")
     total = mi.Spectrum(0.0)
     for lm in model.lights:
         total += _surface_light(scene, lm.light_params(si.wavelengths, width), si, bsdf, ctx, medium,

@@ -48,3 +48,12 @@ def stacked(values):
     for j, x in enumerate(values[1:], 1):
         out = dr.select(lane == j, x, out)
     return out
+
+
+def loop_sum(n: int, width: int, term, label: str):
+    """Σ_{i < n} ``term(i)`` (a Spectrum per lane, ``i`` a UInt32 of ``width`` lanes) in one symbolic
+    loop: ``term`` is traced once, whatever ``n``."""
+    def body(i, acc):
+        return i + 1, acc + term(i)
+    return dr.while_loop((dr.zeros(mi.UInt32, width), dr.zeros(mi.Spectrum, width)), lambda i, acc: i < n, body,
+                         label=label)[1]

@@ -223,10 +223,7 @@ class LightModel:
 
     def host_cone(self):
         """(position, axis, cutoff in radians) as host floats; axis and cutoff None for a point light."""
-        p = _values(self.position())
-        if not self.is_spot:
-            return p, None, None
-        return p, _values(self.spot_axis()), self.spot_angles()[0]
+        return host_cones([self])[0]
 
     def validate(self) -> None:
         if _HELD is not None:
@@ -299,9 +296,7 @@ class LightModel:
         point light. Opaque angles: every spot light traces the same kernel."""
         if not self.is_spot:
             return None, None
-        cutoff, beam = self.spot_angles_opaque()
-        axis = self.spot_axis()
-        return Cone(axis, dr.cos(cutoff)), (Cone(axis, dr.cos(beam)) if self.has_beam_edge else None)
+        return spot_cones(self.spot_axis(), *self.spot_angles_opaque(), self.has_beam_edge)
 
     def geometry(self, o, d):
         """The core's closest-approach :class:`~mitsuba_airlight.core.geometry.Geometry` of the rays
@@ -363,8 +358,13 @@ class LightParams:
         beam edge, both None for a point light)."""
         if not self.is_spot:
             return None, None
-        return (Cone(self.axis, dr.cos(self.cutoff)),
-                Cone(self.axis, dr.cos(self.beam)) if beam_edge else None)
+        return spot_cones(self.axis, self.cutoff, self.beam, beam_edge)
+
+
+def spot_cones(axis, cutoff, beam, beam_edge: bool):
+    """A spot's cutoff :class:`~mitsuba_airlight.core.light.Cone` and its beam cone (None without a beam
+    edge) from its axis and half-angles (radians)."""
+    return Cone(axis, dr.cos(cutoff)), (Cone(axis, dr.cos(beam)) if beam_edge else None)
 
 
 def stack_lights(lights, wavelengths, as_spots: bool = False) -> LightParams:
@@ -419,6 +419,24 @@ def phase_fn(phase, d, wavelengths, active=True):
         g = broadcast(mi.Float(mi.traverse(phase)["g"]), dr.width(d))
         return lambda to_light, cos: angular.hg(cos, g)
     return lambda to_light, cos: phase_value(phase, d, d + to_light, to_light, wavelengths, active)
+
+
+def host_cones(lights) -> list:
+    """:meth:`LightModel.host_cone` of each of ``lights``, read in one batch (two kernels, not two per
+    light)."""
+    if not lights:
+        return []
+    ps = np.array(stacked([lm.position() for lm in lights]), dtype=float).reshape(3, -1)
+    spots = [lm for lm in lights if lm.is_spot]
+    axes = np.array(stacked([lm.spot_axis() for lm in spots]), dtype=float).reshape(3, -1) if spots else None
+    out, k = [], 0
+    for j, lm in enumerate(lights):
+        if lm.is_spot:
+            out.append((ps[:, j], axes[:, k], lm.spot_angles()[0]))
+            k += 1
+        else:
+            out.append((ps[:, j], None, None))
+    return out
 
 
 def tracks_gradients(params) -> bool:
@@ -667,21 +685,8 @@ class SceneModel:
         return hold()
 
     def host_cones(self) -> list:
-        """:meth:`LightModel.host_cone` of every light, read in one batch (two kernels, not two per
-        light)."""
-        if not self.lights:
-            return []
-        ps = np.array(stacked([lm.position() for lm in self.lights]), dtype=float).reshape(3, -1)
-        spots = [lm for lm in self.lights if lm.is_spot]
-        axes = np.array(stacked([lm.spot_axis() for lm in spots]), dtype=float).reshape(3, -1) if spots else None
-        out, k = [], 0
-        for j, lm in enumerate(self.lights):
-            if lm.is_spot:
-                out.append((ps[:, j], axes[:, k], lm.spot_angles()[0]))
-                k += 1
-            else:
-                out.append((ps[:, j], None, None))
-        return out
+        """:meth:`LightModel.host_cone` of every light (:func:`host_cones`)."""
+        return host_cones(self.lights)
 
     def has_surfaces(self) -> bool:
         return any(not _is_null_bsdf(sh.bsdf()) for sh in self.scene.shapes())

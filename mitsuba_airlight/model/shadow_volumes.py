@@ -191,19 +191,14 @@ def _clip(lo, hi, a, b):
 def _face_halfspaces(f: Face, side, p):
     """The shadow volume of the convex polygon ``f`` (light on the side ``side`` of its plane) as
     half-spaces ``(h, e)``: beyond the plane, and inside every edge plane through ``p``."""
-    return _polygon_halfspaces([mi.Point3f(*v) for v in f.verts], mi.Vector3f(*f.normal), f.offset,
-                               mi.Point3f(*f.centroid), side, p)
-
-
-def _polygon_halfspaces(verts, n, offset, c, side, p):
-    """:func:`_face_halfspaces` of a polygon given as arrays: vertices in order, normal, plane offset,
-    an interior point ``c``."""
     sgn = dr.select(side > 0, 1.0, -1.0)
+    n = mi.Vector3f(*f.normal)
     # beyond the plane: sgn (n . x - offset) <= -PLANE_INSET |side|
-    out = [(-sgn * n, sgn * offset - PLANE_INSET * dr.abs(side))]
-    m_verts = len(verts)
+    out = [(-sgn * n, sgn * f.offset - PLANE_INSET * dr.abs(side))]
+    c = mi.Point3f(*f.centroid)
+    m_verts = len(f.verts)
     for i in range(m_verts):
-        qi, qj = verts[i], verts[(i + 1) % m_verts]
+        qi, qj = mi.Point3f(*f.verts[i]), mi.Point3f(*f.verts[(i + 1) % m_verts])
         m = dr.cross(qi - p, qj - p)
         m = m * dr.select(dr.dot(m, c - p) >= 0, 1.0, -1.0)   # the polygon's side of the edge plane
         out.append((m, -dr.dot(m, p)))
@@ -266,12 +261,17 @@ def _sphere_shadow(sphere, setup, o, d, t_a, t_b):
     return _light_inside(inside, dr.norm(_interior_point(o, d, t_a, t_b) - c) > r, t_a, t_b, lo, hi)
 
 
+def _tube_arrays(tube):
+    """A tube's (base point, unit axis, length, radius) as kernel values."""
+    return mi.Point3f(*tube[0]), mi.Vector3f(*tube[1]), tube[2], tube[3]
+
+
 def _tube_setup(tube, p):
     """What the tube's shadow needs of the light at ``p``: ``p`` relative to the tube (axial ``z_p``,
     radial vector ``P_perp``) and the normals of the two planes through ``p`` along the axis that touch
     the cylinder (their crossings are where a ray from ``p`` starts or stops passing the axis within
     r)."""
-    b0, a, r = mi.Point3f(*tube[0]), mi.Vector3f(*tube[1]), tube[3]
+    b0, a, _, r = _tube_arrays(tube)
     w = p - b0
     z_p = dr.dot(w, a)
     P_perp = w - z_p * a
@@ -296,7 +296,7 @@ def _crosses_side(tube, setup, x):
     """Per lane: the segment from the light to ``x`` crosses the tube's side (the cylinder's surface
     between its ends): where the segment's squared distance to the axis, a quadratic in its
     parameter s, equals r^2 at an s in [0, 1] whose point lies between the end planes."""
-    b0, a, length, r = mi.Point3f(*tube[0]), mi.Vector3f(*tube[1]), tube[2], tube[3]
+    _, a, length, r = _tube_arrays(tube)
     p, z_p, P_perp, _ = setup
     v = x - p
     dz = dr.dot(v, a)
@@ -316,7 +316,7 @@ def _tube_shadow(tube, setup, o, d, t_a, t_b):
     point itself crosses the cylinder or an end plane. Those candidates (spurious ones are harmless)
     cut [t_a, t_b] into pieces; each piece is classified at its middle (:func:`_crosses_side`) and the
     shadow is the hull of the shadowed ones."""
-    b0, a, length, r = mi.Point3f(*tube[0]), mi.Vector3f(*tube[1]), tube[2], tube[3]
+    b0, a, length, r = _tube_arrays(tube)
     p, z_p, P_perp, normals = setup
     t_a, t_b = mi.Float(t_a), mi.Float(t_b)
     w0 = o - b0
@@ -332,13 +332,10 @@ def _tube_shadow(tube, setup, o, d, t_a, t_b):
         dl0, dl1 = wa - z_p, da
         cand += list(_roots(dr.dot(V1, V1) - r * r * dl1 * dl1, dr.dot(V0, V1) - r * r * dl0 * dl1,
                             dr.dot(V0, V0) - r * r * dl0 * dl0))
-    cand = [dr.select(dr.isfinite(c) & (c > t_a), dr.minimum(c, t_b), t_a) for c in cand]
+    cand = _sort([dr.select(dr.isfinite(c) & (c > t_a), dr.minimum(c, t_b), t_a) for c in cand])
     # an unbounded segment's last piece reaches past every candidate: classified at a finite point
-    last = cand[0]
-    for c in cand[1:]:
-        last = dr.maximum(last, c)
-    far = dr.select(dr.isfinite(t_b), t_b, 2.0 * last + dr.abs(t_a) + 1.0)
-    edges = [t_a] + _sort(cand) + [far]
+    far = dr.select(dr.isfinite(t_b), t_b, 2.0 * cand[-1] + dr.abs(t_a) + 1.0)
+    edges = [t_a] + cand + [far]
     lo, hi = dr.full(mi.Float, dr.inf, dr.width(o)), dr.full(mi.Float, -dr.inf, dr.width(o))
     for e0, e1 in zip(edges[:-1], edges[1:]):
         dark = (e1 > e0) & _crosses_side(tube, setup, o + d * (0.5 * (e0 + e1)))

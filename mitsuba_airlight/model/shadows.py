@@ -168,11 +168,9 @@ class Occluders:
         box = mi.ScalarBoundingBox3f()
         kept = []
         for s, (balls, tube) in zip(self.rest, self.rest_now() if rest_now is None else rest_now):
-            b = s.bbox()
-            lo, hi = np.array(b.min, dtype=float), np.array(b.max, dtype=float)
-            if not spot or (balls_meet_cone(*balls, p, axis, cutoff) and balls_meet_cone(
-                    (0.5 * (lo + hi))[None, :], [0.5 * float(np.linalg.norm(hi - lo))], p, axis, cutoff)):
-                box.expand(b)
+            if not spot or (balls_meet_cone(*balls, p, axis, cutoff)
+                            and balls_meet_cone(*_bbox_ball(s), p, axis, cutoff)):
+                box.expand(s.bbox())
                 kept.append(tube)
         if kept and all(t is not None and t.sees_tube_whole(p) for t in kept) and \
                 len(convex) + len(kept) <= shadow_volumes.MAX_EXACT:
@@ -211,6 +209,8 @@ class Occluders:
 #: margin (radians) of the cone test of :meth:`Occluders.for_light`: far above float32 rounding of the
 #: host geometry (~1e-7), far below any cone a user would tell apart from the next
 CONE_MARGIN = 1e-4
+
+
 def covering_balls(shapes, tubes: bool = False) -> list:
     """Per shape, (balls, tube): balls (centres ``(n, 3)``, radii ``(n,)``, host floats) whose union
     holds its surface (a triangle each for a mesh, a chain along the axis for a cylinder, a sphere
@@ -246,6 +246,11 @@ def _balls_of(shape, m):
         if name == "Sphere":
             radius = float(np.max(np.linalg.norm(m[:3, :3], axis=0)))
         return o[None, :], np.array([radius])
+    return _bbox_ball(shape)
+
+
+def _bbox_ball(shape):
+    """The ball (centre ``(1, 3)``, radius ``(1,)``) around a shape's bounding box."""
     b = shape.bbox()
     lo, hi = np.array(b.min, dtype=float), np.array(b.max, dtype=float)
     return (0.5 * (lo + hi))[None, :], np.array([0.5 * float(np.linalg.norm(hi - lo))])

@@ -11,7 +11,7 @@ render: setup
 	$(PY) -m mitsuba_airlight compare $(SCENE) --spp 4 --seconds 20 -o $(OUT)/lighthouse --force
 
 test: setup
-	$(PY) -m pytest -q --durations=15 tests
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=15 tests
 
 bench: setup
 	$(PY) -m mitsuba_airlight bench

@@ -9,7 +9,8 @@ prints for each variant its frame time and the difference to the full kernel:
 
 * ``floor``: the ``floor`` integrator (camera rays and one intersection);
 * ``full``: the kernel as shipped; ``degree 0``: one node per residual piece;
-* ``no fallback``: without the short/aligned Gauss rule (``dual._finalize`` returns the closed form);
+* ``no fallback``: without the short/aligned test and Gauss rule (``dual._fallback`` returns the closed
+  form);
 * ``no residuals``: the residual fits removed (``dual._residual_v``, ``_residual_w`` return 0);
 * ``no E1``: the endpoint terms (3 complex and 2 real E1 per channel) replaced by zeros;
 * ``no surface``: without the direct lighting of surfaces.
@@ -66,7 +67,7 @@ def main(argv=None) -> int:
         ("floor", {"type": "floor"}, None),
         ("full", {"type": "airlight"}, None),
         ("degree 0", {"type": "airlight", "degree": 0}, None),
-        ("no fallback", {"type": "airlight"}, [(dual, "_finalize", lambda closed, *r: closed)]),
+        ("no fallback", {"type": "airlight"}, [(dual, "_fallback", lambda closed, *r: tuple(closed))]),
         ("no residuals", {"type": "airlight"},
          [(dual, "_residual_v", lambda geo, st, H, f, K, lo, hi, bps, line, nc, ih=1.0: zeros(geo, nc)),
           (dual, "_residual_w", lambda geo, st, H, f, K, lo, hi, bps, line, R_b, T_b, s_b, nc, ih=1.0:

@@ -170,6 +170,28 @@ def test_complex_first_quadrant(fn, prec):
 
 
 @pytest.mark.parametrize("prec", ["f32", "f64"])
+def test_right_half_plane_promise_gives_the_same_values(prec):
+    """``e1_scaled(z, right_half=True)`` (the left-half-plane regions not traced) returns bit for bit
+    what the full evaluation does on the closed right half-plane: both quadrants, the imaginary axis,
+    the real axis (complex and real inputs), and it is checked against mpmath there too."""
+    z, _, scr = refs_quadrant()
+    zz = np.concatenate([z, np.conj(z)])
+    full = _np_complex(sp.e1_scaled(_complex_in(zz, prec)))
+    right = _np_complex(sp.e1_scaled(_complex_in(zz, prec), right_half=True))
+    np.testing.assert_array_equal(right, full)
+    err = _rel_err(right[:len(z)], scr, *_limits(prec))
+    assert np.nanmax(err) <= TOL[prec][0]
+    x, e1p, _ = refs_real()
+    R, dt = (Float64, np.float64) if prec == "f64" else (Float, np.float32)
+    xs = np.concatenate([[0.0], x])
+    a = sp.e1_scaled(R(xs.astype(dt))).numpy()
+    b = sp.e1_scaled(R(xs.astype(dt)), right_half=True).numpy()
+    np.testing.assert_array_equal(a, b)
+    ref = np.array([float(mp.exp(mp.mpf(v)) * e) for v, e in zip(x, e1p)])
+    assert np.max(np.abs(b[1:] - ref) / ref) <= TOL[prec][0]
+
+
+@pytest.mark.parametrize("prec", ["f32", "f64"])
 def test_complex_conjugate_symmetry(prec):
     z, e1r, _ = refs_quadrant()
     zs = z[::3]

@@ -62,8 +62,9 @@ the model decided in Python): :func:`_halves` (segment geometry: the near and fa
 their ends) → :func:`_peak_breakpoints`, :func:`_kinks_v` (where the residual is split) →
 :func:`_line_min`, :func:`_lines` (the chords of f) and :func:`_endpoint_terms` (the 3 complex E1 as
 :math:`\Delta I_0, \Delta I_1, \Delta J_0, \Delta J_1` with :math:`J_e`) → :func:`_residual_v`,
-:func:`_residual_w` (the residual fit) → :func:`_finalize` (:func:`_cancellation` and
-:func:`_gauss_rule_v`, the fallback where the closed form cancels; zero length, clamps). A constant f
+:func:`_residual_w` (the residual fit) → :func:`_finalize` (:func:`_fallback`: :func:`_cancellation` and
+:func:`_gauss_rule_v`, the fallback where the closed form cancels, traced under a symbolic ``if`` on
+bounded segments; zero length, clamps). A constant f
 (``plan.exact``) takes :func:`_exact_isotropic` instead of the middle stages: the line term
 :math:`\Delta I_0` over the whole segment, no split, no fit (the general stages with a constant f
 pay 3 complex E1 and the residual nodes for terms that vanish: 218 ms against 67 ms on 2^20 random
@@ -179,8 +180,9 @@ class Medium:
 # --------------------------------------------------------------------------------------------
 
 def _S(C, Hc, v):
-    """S(H(v+i)) = e^zeta E1(zeta): one complex E1 evaluation (v > 0, Hc >= :data:`H_VACUUM`)."""
-    return e1_scaled(C(Hc * v, Hc))
+    """S(H(v+i)) = e^zeta E1(zeta): one complex E1 evaluation (v > 0, Hc >= :data:`H_VACUUM`: Re zeta
+    > 0, so the left half-plane's regions are not traced)."""
+    return e1_scaled(C(Hc * v, Hc), right_half=True)
 
 
 def _T(geo, sigma_t, t, finite=None):
@@ -193,7 +195,7 @@ def _T(geo, sigma_t, t, finite=None):
 
 def _s1(x):
     """s(x) = e^x E1(x) for real x > 0 (the J_e term)."""
-    return e1_scaled(dr.maximum(x, H_VACUUM))
+    return e1_scaled(dr.maximum(x, H_VACUUM), right_half=True)
 
 
 def _pick(cond, a, b):
@@ -306,7 +308,8 @@ def _halves(geo, ends) -> _Halves:
 def _exact_isotropic(geo, ends, medium: Medium, f0) -> list:
     r"""The closed form for a constant f = f0 (isotropic phase and light): the line term
     :math:`2\sigma_s f_0 \Delta I_0` over the whole segment, no split at t_h,
-    :math:`L = \sigma_s I/(2\pi h)\,[T_b \Im S(\zeta_b) - T_a \Im S(\zeta_a)]` (T_b = 0 at t_b = inf).
+    :math:`L = \sigma_s I/(2\pi h)\,[T_b \Im S(\zeta_b) - T_a \Im S(\zeta_a)]` (T_b = 0 at t_b = inf:
+    the t_b term runs under a symbolic ``if`` on bounded segments, see :func:`_branches`).
     Hazard: the prefactor (with 1/h) is applied to Im S before T: for a light on the ray line (h
     floored at H_EPS x distance) in a thick medium, T Im S ~ T h / (sigma_t u^2) alone underflows
     float32 where the result does not."""
@@ -315,18 +318,40 @@ def _exact_isotropic(geo, ends, medium: Medium, f0) -> list:
     t_a, t_b, t_a64, t_b64 = ends
     fin_b = dr.isfinite(t_b64)
     v_a = geo.v(t_a64)
-    v_b = geo.v(dr.select(fin_b, t_b64, geo.t_h64))
     ih = 1.0 / geo.h
+
+    def far_end(geo, fin_b, t_b, t_b64, sigma_t):
+        """(T_b, Im S(zeta_b) / h) per extinction channel (0 at t_b = inf)."""
+        v_b = geo.v(dr.select(fin_b, t_b64, geo.t_h64))
+        return tuple((_T(geo, st, t_b, fin_b), _S(C, dr.maximum(st * geo.h, H_VACUUM), v_b).imag * (1.0 / geo.h))
+                     for st in sigma_t)
+
+    args = (geo, fin_b, t_b, t_b64, tuple(medium.sigma_t))
+    if _branches(geo.h, medium.sigma_t):
+        ends_b = dr.if_stmt(args, fin_b, far_end,
+                            lambda *a: tuple((F(0.0), F(0.0)) for _ in medium.sigma_t))
+    else:
+        ends_b = far_end(*args)
     terms = []
-    for st in medium.sigma_t:
+    for st, (T_b, s_b) in zip(medium.sigma_t, ends_b):
         Hc = dr.maximum(st * geo.h, H_VACUUM)
-        terms.append((_T(geo, st, t_b, fin_b), _S(C, Hc, v_b).imag * ih, _T(geo, st, t_a), _S(C, Hc, v_a).imag * ih))
+        terms.append((T_b, s_b, _T(geo, st, t_a), _S(C, Hc, v_a).imag * ih))
     out = []
     for c, (ss, f) in enumerate(zip(medium.sigma_s, f0)):
         T_b, s_b, T_a, s_a = terms[0] if medium.grey else terms[c]
         k = 2.0 * ss * f
         out.append(T_b * (s_b * k) - T_a * (s_a * k))
     return out
+
+
+def _branches(*values) -> bool:
+    """Whether a stage may be traced under ``dr.if_stmt`` (SIMD packets with no lane needing it skip
+    it): not in a derivative pass, i.e. when none of ``values`` (what the stage reads) tracks a
+    gradient. The adjoint of a symbolic ``if`` reduces each width-1 parameter it reads over the ray
+    width (4 extra kernels on hg_halo:
+    ``tests/test_gradients.py::test_reverse_pass_is_one_adjoint_kernel``); there every lane computes
+    both sides and selects."""
+    return not dr.grad_enabled(values)
 
 
 def _peak_breakpoints(geo, plan: FitPlan, g):
@@ -438,20 +463,31 @@ def _endpoint_terms(geo, hv: _Halves, st, ih, reduced: bool) -> _Ends:
     differences I0..Je over the halves. Hazards: every term carries its own T (no over/underflow for
     lights behind the camera, thick media, t_b = inf) and is scaled by ``ih`` = 1/h before T (no
     float32 underflow of T x (something ~ h) for lights on the ray line); H >= :data:`H_VACUUM`."""
-    _, C, _ = _types(type(geo.h))
+    F = type(geo.h)
+    _, C, _ = _types(F)
     Hc = dr.maximum(st * geo.h, H_VACUUM)
     S_a = _S(C, Hc, hv.v_a)
-    S_h = _S(C, Hc, type(geo.h)(1.0))
-    S_e = _S(C, Hc, hv.v_e)
-    S_hf = S_h if reduced else dr.conj(e1_scaled(dr.conj(C(Hc, Hc))))
+    S_h = _S(C, Hc, F(1.0))
+
+    def bounded_end(geo, hv, Hc, S_h):
+        """S(H(v_e + i)), s(H v_b), T(t_b): a bounded segment's end terms"""
+        return (_S(C, Hc, hv.v_e), _s1(Hc * dr.select(dr.isfinite(hv.v_b), hv.v_b, 1.0)),
+                _T(geo, st, hv.t_b, hv.fin_b))
+
+    # at t_b = inf, T_b = 0 multiplies them (and v_e = 1: S_e = S_h): only bounded segments evaluate
+    # them, under a symbolic if (:func:`_branches`), saving 1 complex and 1 real E1 in open fog
+    if _branches(geo.h, st):
+        S_e, je_b, T_b = dr.if_stmt((geo, hv, Hc, S_h), hv.fin_b, bounded_end,
+                                    lambda geo, hv, Hc, S_h: (S_h, F(0.0), F(0.0)))
+    else:
+        S_e, je_b, T_b = bounded_end(geo, hv, Hc, S_h)
+    S_hf = S_h if reduced else dr.conj(e1_scaled(dr.conj(C(Hc, Hc)), right_half=True))
     S_n = _pick(hv.has_far, S_h, S_e)
     S_f = _pick(hv.has_near, S_hf, S_a)
     T_a = _T(geo, st, hv.t_a)
     T_n = _T(geo, st, hv.t_n)
     T_f = _T(geo, st, hv.t_f)
-    T_b = _T(geo, st, hv.t_b, hv.fin_b)
     je_f = _s1(Hc * hv.v_f)
-    je_b = _s1(Hc * dr.select(dr.isfinite(hv.v_b), hv.v_b, 1.0))
     near, far = hv.has_near, hv.has_far
     dI0 = dr.select(near, T_n * (S_n.imag * ih) - T_a * (S_a.imag * ih), 0.0)
     dI1 = dr.select(near, T_a * (S_a.real * ih) - T_n * (S_n.real * ih), 0.0)
@@ -590,12 +626,11 @@ def _r_plus_dt(dt, r, h):
 
 class _Fallback(NamedTuple):
     """Which lanes take the Gauss rule in v (``use``), its width ``DV`` = v_b - v_a there (0
-    elsewhere), v_a, t + r at t_a (``P_a``) and the zero-length lanes (``empty``)."""
+    elsewhere), v_a and t + r at t_a (``P_a``)."""
     use: object
     DV: object
     v_a: object
     P_a: object
-    empty: object
 
 
 def _cancellation(geo, ends, medium: Medium) -> _Fallback:
@@ -636,7 +671,7 @@ def _cancellation(geo, ends, medium: Medium) -> _Fallback:
     depth = dr.select(fin_b, medium.sigma_t_max() * (h * dv), dr.inf)
     aligned = ~short & (span < ALIGNED * rest) & (depth < ALIGNED_DEPTH)
     use = short | aligned
-    return _Fallback(use, dr.select(use, dv, 0.0), v_a, F(t_a) + r_a, ~(length64 > 0))
+    return _Fallback(use, dr.select(use, dv, 0.0), v_a, F(t_a) + r_a)
 
 
 def _gauss_rule_v(geo, fb: _Fallback, f: Angular, kinks_v, medium: Medium) -> list:
@@ -682,10 +717,35 @@ def _gauss_rule_v(geo, fb: _Fallback, f: Angular, kinks_v, medium: Medium) -> li
 
 def _finalize(closed, geo, ends, medium: Medium, f: Angular, kinks_v) -> list:
     """Both entry points end here: the closed form, or the Gauss rule in v where it cancels
-    (:func:`_cancellation`, :func:`_gauss_rule_v`), then the clamps. A zero-length segment scatters
-    exactly 0; radiance is never negative; non-finite values (only where the integral diverges, a
-    light on the segment, or where a flushed denormal divides) and values above :data:`LARGE` become
-    LARGE, the documented large finite value."""
+    (:func:`_fallback`), then the clamps. A zero-length segment scatters exactly 0; radiance is never
+    negative; non-finite values (only where the integral diverges, a light on the segment, or where a
+    flushed denormal divides) and values above :data:`LARGE` become LARGE, the documented large
+    finite value.
+
+    Only a bounded, non-empty segment can cancel, so the test and the rule run under ``dr.if_stmt`` on
+    that: SIMD packets of unbounded segments (a camera in open fog) skip both. The test alone, in
+    double precision with two atan and two hypot, was 5 ms of point_fog's 21 ms frame at 512²
+    (``scripts/kernel_profile.py``). Not in a derivative pass (:func:`_branches`)."""
+    _, _, t_a, t_b = ends
+    length64 = t_b - t_a
+    if not _branches(closed):
+        out = _fallback(closed, geo, ends, medium, f, kinks_v)
+    else:
+        out = dr.if_stmt((tuple(closed), geo, ends, medium, kinks_v), dr.isfinite(t_b) & (length64 > 0),
+                         lambda closed, geo, ends, medium, kinks_v: _fallback(closed, geo, ends, medium, f,
+                                                                              kinks_v),
+                         lambda closed, *rest: closed)
+    empty = ~(length64 > 0)
+    res = []
+    for v in out:
+        v = dr.select(dr.isfinite(v), dr.maximum(v, 0.0), LARGE)
+        res.append(dr.select(empty, 0.0, dr.minimum(v, LARGE)))
+    return res
+
+
+def _fallback(closed, geo, ends, medium: Medium, f: Angular, kinks_v) -> tuple:
+    """The closed form ``closed``, replaced by the Gauss rule in v on the lanes where it cancels
+    (:func:`_cancellation`, :func:`_gauss_rule_v`)."""
     fb = _cancellation(geo, ends, medium)
     acc = _gauss_rule_v(geo, fb, f, kinks_v, medium)
     res = []
@@ -694,10 +754,10 @@ def _finalize(closed, geo, ends, medium: Medium, f: Angular, kinks_v) -> list:
         # T(t_a) applied in two halves: T alone may be below the float32 range (e^{-87}) while
         # T x acc is not (acc ~ span / h is large for a light near the ray line)
         T_half = dr.exp(-0.5 * st * fb.P_a)
-        v = dr.select(fb.use, (T_half * (medium.sigma_s[c] * a)) * T_half, o)
-        v = dr.select(dr.isfinite(v), dr.maximum(v, 0.0), LARGE)
-        res.append(dr.select(fb.empty, 0.0, dr.minimum(v, LARGE)))
-    return res
+        res.append(dr.select(fb.use, (T_half * (medium.sigma_s[c] * a)) * T_half, o))
+    return tuple(res)
+
+
 # --------------------------------------------------------------------------------------------
 # A numpy front end (tests, benchmarks, the float64 path)
 # --------------------------------------------------------------------------------------------

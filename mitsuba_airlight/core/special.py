@@ -197,9 +197,11 @@ _PREC = {False: _Prec(False), True: _Prec(True)}
 class _Ctx:
     """The Dr.Jit types matching an input: backend module, real/complex/bool/int, precision."""
 
-    def __init__(self, mod, double):
+    def __init__(self, mod, double, right_half=False):
         self.mod = mod
         self.double = double
+        #: the caller guarantees Re z >= 0 (or real z >= 0): the left-half-plane regions are not traced
+        self.right_half = right_half
         self.R = mod.Float64 if double else mod.Float
         self.C = mod.Complex2f64 if double else mod.Complex2f
         self.I = mod.Int32
@@ -211,7 +213,7 @@ _TYPE_MSG = ("{fn}(): expected a Dr.Jit JIT array of the active backend -- Float
              "real ones (e.g. Array3f) -- but got {tp}")
 
 
-def _classify(z, fn):
+def _classify(z, fn, right_half=False):
     """Return (kind, ctx) with kind in {'real', 'complex', 'nested'}; raise TypeError otherwise."""
     tp = type(z)
     if not (dr.is_array_v(z) and dr.is_jit_v(z)):
@@ -222,7 +224,7 @@ def _classify(z, fn):
     mod = sys.modules.get(tp.__module__)
     if mod is None or not hasattr(mod, "Complex2f64"):
         raise TypeError(_TYPE_MSG.format(fn=fn, tp=f"{tp.__module__}.{tp.__name__}"))
-    ctx = _Ctx(mod, vt == dr.VarType.Float64)
+    ctx = _Ctx(mod, vt == dr.VarType.Float64, right_half)
     if dr.is_complex_v(z):
         if dr.depth_v(z) != 2:
             raise TypeError(_TYPE_MSG.format(fn=fn, tp=f"{tp.__module__}.{tp.__name__}"))
@@ -527,12 +529,14 @@ def _complex_core(x, y, scaled, ctx):
         b_r, b_i = _rhp_rational(x, y, scaled, ctx)
         out_r, out_i = dr.select(ser, a_r, b_r), dr.select(ser, a_i, b_i)
 
-    # left half-plane [C]-[E]: inside a conditional, skipped by packets without such lanes
-    left = x < 0
-    out_r, out_i = dr.if_stmt(
-        (x, y, lnr, th, left, out_r, out_i), left,
-        lambda *a: _left_half_plane(*a[:5], scaled, ctx),
-        lambda *a: (a[5], a[6]))
+    # left half-plane [C]-[E]: inside a conditional, skipped by packets without such lanes (and
+    # not traced at all where the caller guarantees Re z >= 0: its loops are most of the trace)
+    if not ctx.right_half:
+        left = x < 0
+        out_r, out_i = dr.if_stmt(
+            (x, y, lnr, th, left, out_r, out_i), left,
+            lambda *a: _left_half_plane(*a[:5], scaled, ctx),
+            lambda *a: (a[5], a[6]))
 
     # |z| huge (products in [B] would overflow): S = 1/z
     out_r, out_i = dr.if_stmt(
@@ -632,10 +636,13 @@ def _real_e1_core(x, scaled, ctx):
         pos = dr.select(ser, dr.exp(ax) * e_ser, s)
     else:
         pos = dr.select(ser, e_ser, dr.exp(-ax) * s)
-    neg = x < 0
-    out = dr.if_stmt((ax, pos, neg), neg,
-                     lambda ax, pos, neg: -_ei_pos(ax, neg, scaled, ctx),
-                     lambda ax, pos, neg: pos)
+    if ctx.right_half:
+        out = pos
+    else:
+        neg = x < 0
+        out = dr.if_stmt((ax, pos, neg), neg,
+                         lambda ax, pos, neg: -_ei_pos(ax, neg, scaled, ctx),
+                         lambda ax, pos, neg: pos)
     out = dr.select(ax > P.huge, dr.rcp(x) if scaled else dr.select(x > 0, 0.0, -dr.inf), out)
     return dr.select(x == 0, dr.inf, out)
 
@@ -736,10 +743,10 @@ class _SpecialOp(dr.CustomOp):
         return f"special.{self.fn}"
 
 
-def _apply(z, fn):
-    kind, ctx = _classify(z, fn)
+def _apply(z, fn, right_half=False):
+    kind, ctx = _classify(z, fn, right_half)
     if kind == "nested":
-        return type(z)(*[_apply(z[i], fn) for i in range(len(z))])
+        return type(z)(*[_apply(z[i], fn, right_half) for i in range(len(z))])
     tp = type(z)
     if dr.is_diff_v(z) and dr.grad_enabled(z):
         out = dr.custom(_SpecialOp, z, fn, kind, ctx)
@@ -755,9 +762,14 @@ def e1(z):
     return _apply(z, "e1")
 
 
-def e1_scaled(z):
-    r""":math:`e^{z}E_1(z)` without under/overflow (:math:`\approx 1/z` for large :math:`|z|`)."""
-    return _apply(z, "e1_scaled")
+def e1_scaled(z, right_half: bool = False):
+    r""":math:`e^{z}E_1(z)` without under/overflow (:math:`\approx 1/z` for large :math:`|z|`).
+
+    ``right_half=True``: the caller guarantees :math:`\Re z \ge 0` (real ``z >= 0``); the
+    left-half-plane regions [C]-[E] are then not traced (a smaller kernel and less tracing). Lanes that
+    break the promise get region [A]/[B]'s value there, which is wrong: only for arguments that hold by
+    construction (the dual formulation's :math:`H(v+i)`, :math:`Hv` with :math:`v > 0`)."""
+    return _apply(z, "e1_scaled", right_half)
 
 
 def ei(z):

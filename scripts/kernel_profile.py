@@ -4,8 +4,10 @@
     python scripts/kernel_profile.py [SCENE] [--res 512] [--rounds 5]
 
 Renders SCENE (default scenes/hg_halo.xml) at 1 spp with ``mi.render``, evaluated and synchronized
-(Dr.Jit launches LLVM kernels asynchronously), median of ``--rounds`` after a compiling call, and
-prints for each variant its frame time and the difference to the full kernel:
+(Dr.Jit launches LLVM kernels asynchronously), every variant once per round, ``--rounds`` interleaved
+rounds after a compiling one (the machine is shared: interleaving keeps the comparison fair), and
+prints for each variant the median frame time, its kernel execution time (Dr.Jit's kernel history) and
+the difference to the full kernel:
 
 * ``floor``: the ``floor`` integrator (camera rays and one intersection);
 * ``full``: the kernel as shipped; ``degree 0``: one node per residual piece;
@@ -13,11 +15,14 @@ prints for each variant its frame time and the difference to the full kernel:
   form);
 * ``no residuals``: the residual fits removed (``dual._residual_v``, ``_residual_w`` return 0);
 * ``no E1``: the endpoint terms (3 complex and 2 real E1 per channel) replaced by zeros;
-* ``no surface``: without the direct lighting of surfaces.
+* ``no surface``: without the direct lighting of surfaces;
+* ``select, no if``: the same image, every lane evaluating the cancellation test, the rule and a
+  bounded segment's end terms and selecting (``dual._branches`` false: what derivative passes do);
+* ``left half traced``: the same image, E1 tracing its left-half-plane regions as well.
 
-The variants compute wrong images: they only measure what each stage costs. Also prints, for the full
-kernel, the share of the frame that is kernel execution (Dr.Jit's kernel history) against the Python
-tracing of the frame, which Dr.Jit repeats at every ``mi.render`` even when the kernel is cached.
+The "no ..." variants compute wrong images: they only measure what each stage costs. Also prints, for
+the full kernel, the share of the frame that is kernel execution against the Python tracing of the
+frame, which Dr.Jit repeats at every ``mi.render`` even when the kernel is cached.
 """
 from __future__ import annotations
 
@@ -42,7 +47,7 @@ def main(argv=None) -> int:
     import mitsuba as mi
     from mitsuba_airlight.tools.render import ensure_variant
     ensure_variant("llvm_ad_rgb")
-    from mitsuba_airlight.core import dual
+    from mitsuba_airlight.core import dual, special
     from mitsuba_airlight.integrators import common
 
     scene = mi.load_file(a.scene, res_x=a.res, res_y=a.res, spp=1)
@@ -51,16 +56,6 @@ def main(argv=None) -> int:
         img = mi.render(scene, integrator=integ, spp=1)
         dr.eval(img)
         dr.sync_thread()
-
-    def timed(props):
-        integ = mi.load_dict(props)
-        frame(integ)
-        ts = []
-        for _ in range(a.rounds):
-            t = time.perf_counter()
-            frame(integ)
-            ts.append(time.perf_counter() - t)
-        return float(np.median(ts))
 
     zeros = lambda geo, nc: [0.0 * geo.h for _ in range(nc)]  # noqa: E731
     variants = [
@@ -75,33 +70,51 @@ def main(argv=None) -> int:
         ("no E1", {"type": "airlight"},
          [(dual, "_endpoint_terms", lambda geo, hv, st, ih, reduced: dual._Ends(*([0.0 * geo.h] * 6)))]),
         ("no surface", {"type": "airlight"}, [(common, "surface_direct", lambda *r, **k: mi.Spectrum(0.0))]),
+        # the same image, computed the way it was before the open-fog branches: every lane evaluates the
+        # cancellation test, the rule and a bounded segment's end terms, and selects
+        ("select, no if", {"type": "airlight"}, [(dual, "_branches", lambda *v: False)]),
+        # ... and E1 traces its left half-plane regions (never reached by the dual formulation's arguments)
+        ("left half traced", {"type": "airlight"},
+         [(dual, "_S", lambda C, Hc, v: special.e1_scaled(C(Hc * v, Hc))),
+          (dual, "_s1", lambda x: special.e1_scaled(dr.maximum(x, dual.H_VACUUM)))]),
     ]
-    out = {}
-    for name, props, patches in variants:
+    integs = {name: mi.load_dict(props) for name, props, _ in variants}
+
+    def timed(name, patches):
+        """(wall, kernel execution) seconds of one frame of variant ``name``, its patches applied."""
         saved = [(m, k, getattr(m, k)) for m, k, _ in patches or []]
         try:
             for m, k, f in patches or []:
                 setattr(m, k, f)
-            out[name] = timed(props)
+            dr.kernel_history()
+            t = time.perf_counter()
+            frame(integs[name])
+            wall = time.perf_counter() - t
+            hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+            return wall, sum(k["execution_time"] for k in hist) / 1e3
         finally:
             for m, k, f in saved:
                 setattr(m, k, f)
-    full = out["full"]
-    print(f"{Path(a.scene).stem} {a.res}x{a.res}, 1 spp, median of {a.rounds}")
-    for name, t in out.items():
-        extra = "" if name in ("floor", "full") else f"   stage cost {1e3 * (full - t):+.1f} ms"
-        print(f"  {name:14s} {1e3 * t:8.1f} ms  {t / out['floor']:5.2f}x floor{extra}")
-    integ = mi.load_dict({"type": "airlight"})
-    frame(integ)
+
+    # interleaved rounds (the machine is shared): every variant once per round, after a compiling call
     dr.set_flag(dr.JitFlag.KernelHistory, True)
-    dr.kernel_history()
-    t = time.perf_counter()
-    frame(integ)
-    wall = time.perf_counter() - t
-    hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+    runs = {name: [] for name, _, _ in variants}
+    for rnd in range(a.rounds + 1):
+        for name, _, patches in variants:
+            t = timed(name, patches)
+            if rnd:
+                runs[name].append(t)
     dr.set_flag(dr.JitFlag.KernelHistory, False)
-    exe = sum(k["execution_time"] for k in hist) / 1e3
-    print(f"  full frame: {1e3 * wall:.1f} ms wall, {1e3 * exe:.1f} ms in {len(hist)} kernels, "
+    out = {name: np.median(np.array(r), axis=0) for name, r in runs.items()}
+    full = out["full"][0]
+    print(f"{Path(a.scene).stem} {a.res}x{a.res}, 1 spp, median of {a.rounds} interleaved rounds "
+          f"(wall; kernel execution)")
+    for name, (t, k) in out.items():
+        extra = "" if name in ("floor", "full") else f"   stage cost {1e3 * (full - t):+.1f} ms"
+        print(f"  {name:16s} {1e3 * t:8.1f} ms  {t / out['floor'][0]:5.2f}x floor  kernels {1e3 * k:6.1f} ms"
+              f"{extra}")
+    wall, exe = out["full"]
+    print(f"  full frame: {1e3 * wall:.1f} ms wall, {1e3 * exe:.1f} ms in kernels, "
           f"{1e3 * (wall - exe):.1f} ms tracing and launching")
     return 0
 

@@ -327,7 +327,7 @@ def _exact_isotropic(geo, ends, medium: Medium, f0) -> list:
                      for st in sigma_t)
 
     args = (geo, fin_b, t_b, t_b64, tuple(medium.sigma_t))
-    if _branches(geo.h, medium.sigma_t):
+    if _branches(geo.h, medium.sigma_t, t_b, t_b64):
         ends_b = dr.if_stmt(args, fin_b, far_end,
                             lambda *a: tuple((F(0.0), F(0.0)) for _ in medium.sigma_t))
     else:
@@ -476,7 +476,7 @@ def _endpoint_terms(geo, hv: _Halves, st, ih, reduced: bool) -> _Ends:
 
     # at t_b = inf, T_b = 0 multiplies them (and v_e = 1: S_e = S_h): only bounded segments evaluate
     # them, under a symbolic if (:func:`_branches`), saving 1 complex and 1 real E1 in open fog
-    if _branches(geo.h, st):
+    if _branches(geo.h, st, hv):
         S_e, je_b, T_b = dr.if_stmt((geo, hv, Hc, S_h), hv.fin_b, bounded_end,
                                     lambda geo, hv, Hc, S_h: (S_h, F(0.0), F(0.0)))
     else:

@@ -116,6 +116,28 @@ def test_reduced_matches_unreduced(g):
     assert np.max(np.abs(a - b)[lit] / b[lit]) < 2e-6
 
 
+@pytest.mark.parametrize("g", [0.0, 0.9, -0.6])
+def test_open_fog_branches_match_the_select_path(g, monkeypatch):
+    """The primal kernel's symbolic ifs on bounded segments (``dual._branches``: the cancellation test
+    and rule, a bounded segment's t_b terms) give what every lane computing both sides and selecting
+    gives (the derivative passes' path), to float32 rounding: a mix of bounded, unbounded, short and
+    zero-length segments, ahead of and behind the light, point light and spot."""
+    o, d, p, tb = hard_rays.uniform_rays(96, seed=11)
+    tb = np.array(tb, dtype=float)
+    tb[::3] = np.inf
+    tb[1::8] = 1e-4
+    tb[2::16] = 0.0
+    spot = None if g else (np.array([0.0, -1.0, 0.0]), 80.0, 60.0)    # wide: most rays meet its cone
+    a = dual.evaluate_numpy(o, d, 0.0, tb, p, 0.5, 0.4, 2.0, g=g, spot=spot)
+    monkeypatch.setattr(dual, "_branches", lambda *values: False)
+    b = dual.evaluate_numpy(o, d, 0.0, tb, p, 0.5, 0.4, 2.0, g=g, spot=spot)
+    assert np.all(np.isfinite(a)) and np.all(a >= 0)
+    assert np.all(a[tb == 0.0] == 0.0) and np.all(b[tb == 0.0] == 0.0)
+    lit = b > 1e-6 * b.max()
+    assert lit.sum() > 48
+    assert np.max(np.abs(a - b)[lit] / b[lit]) < 2e-6
+
+
 # ---------------------------------------------------------------------------------------------
 # Random rays: many in one kernel, against the reference
 # ---------------------------------------------------------------------------------------------

@@ -319,23 +319,21 @@ def _exact_isotropic(geo, ends, medium: Medium, f0) -> list:
     fin_b = dr.isfinite(t_b64)
     v_a = geo.v(t_a64)
     ih = 1.0 / geo.h
+    Hcs = tuple(dr.maximum(st * geo.h, H_VACUUM) for st in medium.sigma_t)
 
-    def far_end(geo, fin_b, t_b, t_b64, sigma_t):
+    def far_end(geo, fin_b, t_b, t_b64, sigma_t, Hcs, ih):
         """(T_b, Im S(zeta_b) / h) per extinction channel (0 at t_b = inf)."""
         v_b = geo.v(dr.select(fin_b, t_b64, geo.t_h64))
-        return tuple((_T(geo, st, t_b, fin_b), _S(C, dr.maximum(st * geo.h, H_VACUUM), v_b).imag * (1.0 / geo.h))
-                     for st in sigma_t)
+        return tuple((_T(geo, st, t_b, fin_b), _S(C, Hc, v_b).imag * ih) for st, Hc in zip(sigma_t, Hcs))
 
-    args = (geo, fin_b, t_b, t_b64, tuple(medium.sigma_t))
+    args = (geo, fin_b, t_b, t_b64, tuple(medium.sigma_t), Hcs, ih)
     if _branches(geo.h, medium.sigma_t, t_b, t_b64):
         ends_b = dr.if_stmt(args, fin_b, far_end,
                             lambda *a: tuple((F(0.0), F(0.0)) for _ in medium.sigma_t))
     else:
         ends_b = far_end(*args)
-    terms = []
-    for st, (T_b, s_b) in zip(medium.sigma_t, ends_b):
-        Hc = dr.maximum(st * geo.h, H_VACUUM)
-        terms.append((T_b, s_b, _T(geo, st, t_a), _S(C, Hc, v_a).imag * ih))
+    terms = [(T_b, s_b, _T(geo, st, t_a), _S(C, Hc, v_a).imag * ih)
+             for st, Hc, (T_b, s_b) in zip(medium.sigma_t, Hcs, ends_b)]
     out = []
     for c, (ss, f) in enumerate(zip(medium.sigma_s, f0)):
         T_b, s_b, T_a, s_a = terms[0] if medium.grey else terms[c]

@@ -18,7 +18,14 @@ the difference to the full kernel:
 * ``no surface``: without the direct lighting of surfaces;
 * ``select, no if``: the same image, every lane evaluating the cancellation test, the rule and a
   bounded segment's end terms and selecting (``dual._branches`` false: what derivative passes do);
-* ``left half traced``: the same image, E1 tracing its left-half-plane regions as well.
+* ``left half traced``: the same image, E1 tracing its left-half-plane regions as well;
+* ``pieces not skipped``: the same image, every lane evaluating every residual piece, empty ones included
+  (``dual._maybe_empty`` without its symbolic ``if``);
+* ``ladder from the peak``: an HG peak's residual breakpoints at fixed multiples of the lobe width
+  (``k eps``, graded from the peak rather than from the segment's end, as before issue 15's last
+  session); a slightly different image (the same fit error bound, README degree table);
+* ``distance per node``: the same image to float32 rounding, each residual node's transmittance
+  from t + r(t) with r in double precision (``dual._T``) instead of t + r = t_h + h v (``dual._T_v``).
 
 The "no ..." variants compute wrong images: they only measure what each stage costs. Also prints, for
 the full kernel, the share of the frame that is kernel execution against the Python tracing of the
@@ -34,6 +41,21 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def _ladder_from_peak(geo, hv, plan, g):
+    """``dual._peak_breakpoints`` with the rungs at k eps (near) or 1/(k eps) (far), k in the plan's
+    ladder, whatever the segment."""
+    import drjit as dr
+    from mitsuba_airlight.core import dual
+    if not plan.ladder:
+        return [], [], None, None
+    F = type(geo.h)
+    width = dual.hg_peak_width(F(dr.detach(g)) if dr.is_array_v(g) else F(float(g)))
+    zero = 0.0 * geo.h
+    if plan.forward:
+        return [k * width + zero for k in plan.ladder], [], plan.ladder[-1] * width, None
+    return [], [1.0 / (k * width) + zero for k in plan.ladder], None, 1.0 / (plan.ladder[-1] * width)
 
 
 def main(argv=None) -> int:
@@ -64,8 +86,8 @@ def main(argv=None) -> int:
         ("degree 0", {"type": "airlight", "degree": 0}, None),
         ("no fallback", {"type": "airlight"}, [(dual, "_fallback", lambda closed, *r: tuple(closed))]),
         ("no residuals", {"type": "airlight"},
-         [(dual, "_residual_v", lambda geo, st, H, f, K, lo, hi, bps, line, nc, ih=1.0: zeros(geo, nc)),
-          (dual, "_residual_w", lambda geo, st, H, f, K, lo, hi, bps, line, R_b, T_b, s_b, nc, ih=1.0:
+         [(dual, "_residual_v", lambda geo, st, H, f, K, lo, hi, bps, line, nc, *rest: zeros(geo, nc)),
+          (dual, "_residual_w", lambda geo, st, H, f, K, lo, hi, bps, line, R_b, T_b, s_b, nc, *rest:
            zeros(geo, nc))]),
         ("no E1", {"type": "airlight"},
          [(dual, "_endpoint_terms", lambda geo, hv, st, ih, reduced: dual._Ends(*([0.0 * geo.h] * 6)))]),
@@ -77,6 +99,12 @@ def main(argv=None) -> int:
         ("left half traced", {"type": "airlight"},
          [(dual, "_S", lambda C, Hc, v: special.e1_scaled(C(Hc * v, Hc))),
           (dual, "_s1", lambda x: special.e1_scaled(dr.maximum(x, dual.H_VACUUM)))]),
+        ("pieces not skipped", {"type": "airlight"},
+         [(dual, "_maybe_empty", lambda piece, lo, hi, nc, skip: piece(lo, hi))]),
+        ("ladder from the peak", {"type": "airlight"}, [(dual, "_peak_breakpoints", _ladder_from_peak)]),
+        # ... and each residual node's transmittance from the distance r(t) in double precision
+        ("distance per node", {"type": "airlight"},
+         [(dual, "_T_v", lambda geo, st, v: dual._T(geo, st, geo.point_v(v)[0]))]),
     ]
     integs = {name: mi.load_dict(props) for name, props, _ in variants}
 
@@ -111,7 +139,7 @@ def main(argv=None) -> int:
           f"(wall; kernel execution)")
     for name, (t, k) in out.items():
         extra = "" if name in ("floor", "full") else f"   stage cost {1e3 * (full - t):+.1f} ms"
-        print(f"  {name:16s} {1e3 * t:8.1f} ms  {t / out['floor'][0]:5.2f}x floor  kernels {1e3 * k:6.1f} ms"
+        print(f"  {name:20s} {1e3 * t:8.1f} ms  {t / out['floor'][0]:5.2f}x floor  kernels {1e3 * k:6.1f} ms"
               f"{extra}")
     wall, exe = out["full"]
     print(f"  full frame: {1e3 * wall:.1f} ms wall, {1e3 * exe:.1f} ms in kernels, "

@@ -7,6 +7,7 @@ same Dr.Jit code separates formula error from float32 rounding.
 """
 import math
 
+import drjit as dr
 import mpmath as mp
 import numpy as np
 import pytest
@@ -136,6 +137,76 @@ def test_open_fog_branches_match_the_select_path(g, monkeypatch):
     lit = b > 1e-6 * b.max()
     assert lit.sum() > 48
     assert np.max(np.abs(a - b)[lit] / b[lit]) < 2e-6
+
+
+def _ladder_rays(g, n_widths):
+    """Rays whose segment begins (g > 0: the near half, v_a) or ends (g < 0: the far half, v_b) at
+    ``n_widths`` HG lobe widths from the peak: camera at 0 looking along z, the light at distance 3."""
+    eps = (1 - abs(g)) / (1 + abs(g))
+    o, d, p, tb = [], [], [], []
+    for k in n_widths:
+        for t_end in (np.inf, None):
+            if g > 0 or t_end is np.inf:   # v_a = tan(alpha / 2), alpha the angle to the light at 0
+                alpha = 2 * math.atan(min(k * eps, 0.95))
+                tb_k = np.inf if t_end is np.inf else 5.0
+            else:              # the light at 60 deg; t_b where v_b = 1 / (k eps) (u = (v - 1/v) / 2)
+                alpha = math.radians(60.0)
+                v_b = max(1.0 / (k * eps), 1.05)
+                tb_k = 3 * math.cos(alpha) + 3 * math.sin(alpha) * 0.5 * (v_b - 1 / v_b)
+            o.append([0.0, 0.0, 0.0])
+            d.append([0.0, 0.0, 1.0])
+            p.append([3 * math.sin(alpha), 0.0, 3 * math.cos(alpha)])
+            tb.append(tb_k)
+    return f32(o), f32(d), f32(p), np.array(tb)
+
+
+@pytest.mark.parametrize("g", [0.9, -0.9, 0.99, -0.99])
+@pytest.mark.parametrize("sigma_t", [0.05, 2.0])
+def test_peak_ladder_graded_from_the_segment_end(g, sigma_t):
+    """An HG peak's residual breakpoints are graded from the segment's end nearest the peak
+    (``dual._peak_breakpoints``): segments beginning (forward lobe) or ending (backward lobe) at 0.3 to
+    30 lobe widths from the peak, beyond the peak's own ladder or inside it, keep the HG bounds
+    (accuracy table) against the float64 reference, finite and bounded segments alike."""
+    o, d, p, tb = _ladder_rays(g, (0.3, 1.0, 2.0, 4.5, 10.0, 30.0))
+    got = np.array([dual.evaluate_numpy(o[i:i + 1], d[i:i + 1], 0.0, tb[i], p[i:i + 1], sigma_t,
+                                        0.7 * sigma_t, 3.0, g=g)[0] for i in range(len(o))])
+    ref = np.array([reference.inscatter(o[i], d[i], 0.0, tb[i], p[i], 3.0, f32(sigma_t), f32(0.7 * sigma_t),
+                                        phase=float(f32(g))) for i in range(len(o))])
+    err = np.abs(got - ref) / ref
+    assert np.all(np.isfinite(got)) and np.all(got > 0)
+    assert err.max() <= (2e-4 if abs(g) <= 0.9 else 1e-3), (err.max(), np.argmax(err))
+
+
+def test_tinted_grey_shape_integrates_one_channel():
+    """f = tint × shape (``LightSpec.tint``: the light's intensity spectrum, constant along each ray)
+    with a grey shape in a grey medium gives per channel what f with the intensity inside gives (to
+    float32 rounding), and its kernel does one channel's work: no more operations than with a
+    single-channel tint (773 fewer than with the intensity inside f, HG 0.9, rgb)."""
+    from drjit.llvm.ad import Array3f, Float
+    o, d, p, tb = hard_rays.uniform_rays(64, seed=3)
+    O, D = (Array3f(*(Float(dual.aligned_buffer(x[:, k], np.float32)) for k in range(3))) for x in (o, d))
+    P, TB = Array3f(*(float(x) for x in p)), Float(dual.aligned_buffer(np.asarray(tb), np.float32))
+    G = dr.opaque(Float, 0.9)
+    I = [dr.opaque(Float, x) for x in (3.0, 2.0, 1.0)]
+
+    def run(tint, n):
+        hg = lambda wl, cos: angular.hg(cos, G)  # noqa: E731
+        f = (lambda wl, cos: [hg(wl, cos)]) if tint else (lambda wl, cos: [hg(wl, cos) * i for i in I[:n]])
+        spec = dual.LightSpec(P, f, dual.FitPlan.of(0.9), g=G, tint=I[:n] if tint else None)
+        med = dual.Medium([dr.opaque(Float, 0.5)], [dr.opaque(Float, 0.4)] * n)
+        dr.kernel_history()
+        with dr.scoped_set_flag(dr.JitFlag.KernelHistory, True):
+            out = dual.radiance(med, spec.lit(O, D, [(Float(0.0), TB)]))
+            dr.eval(out)
+            ops = [k["operation_count"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+        return [x.numpy() for x in out], sum(ops)
+
+    tinted, ops_tinted = run(True, 3)
+    inside, ops_inside = run(False, 3)
+    _, ops_mono = run(True, 1)
+    for a, b in zip(tinted, inside):
+        assert np.all(np.isfinite(a)) and np.max(np.abs(a - b) / np.maximum(b, 1e-30)) < 2e-6
+    assert ops_tinted <= ops_mono + 16 and ops_inside > ops_tinted + 500, (ops_tinted, ops_mono, ops_inside)
 
 
 # ---------------------------------------------------------------------------------------------

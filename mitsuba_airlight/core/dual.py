@@ -86,7 +86,7 @@ transmittance factor, so nothing underflows float32 before the result does).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import List, NamedTuple, Sequence
 
 import drjit as dr
@@ -94,8 +94,8 @@ import drjit as dr
 from mitsuba_airlight.core import angular
 from mitsuba_airlight.core.geometry import (H_EPS, V_MAX, V_MIN, Geometry, _any_perpendicular,  # noqa: F401
                                             _ends, _types)
-from mitsuba_airlight.core.light import (DEFAULT_DEGREE, G_SPLIT, Angular, Cone, FitPlan,  # noqa: F401
-                                         LightSpec, LitLight, hg_peak_width)
+from mitsuba_airlight.core.light import (DEFAULT_DEGREE, G_SPLIT, PEAK_RATIO, Angular, Cone,  # noqa: F401
+                                         FitPlan, LightSpec, LitLight, hg_peak_width)
 from mitsuba_airlight.core.special import e1_scaled
 
 #: optical range of the far-half Bessel piece: beyond it (e^{-X_RANGE} of the integrand) the
@@ -193,6 +193,13 @@ def _T(geo, sigma_t, t, finite=None):
     return dr.select(finite, dr.exp(-sigma_t * (ts + geo.r(ts))), 0.0)
 
 
+def _T_v(geo, sigma_t, v):
+    """T at the point of parameter v (near or far half, v = -1/w): t + r = t_h + h v, so no distance
+    is formed (:func:`_T` takes r in double precision, a double sqrt per node). The sum has no
+    cancellation: t + r >= |p - o| >= |t_h|."""
+    return dr.exp(-sigma_t * dr.fma(geo.h, v, geo.t_h))
+
+
 def _s1(x):
     """s(x) = e^x E1(x) for real x > 0 (the J_e term)."""
     return e1_scaled(dr.maximum(x, H_VACUUM), right_half=True)
@@ -214,11 +221,33 @@ def radiance(medium: Medium, light: LitLight) -> list:
     Per interval: 3 complex E1 (4 with ``plan.reduced=False``) and 2 real E1 per extinction channel,
     or, with ``plan.exact`` (f constant), 2 complex E1 (1 where t_b = inf). The ends of an interval may
     be of the ray's Float type or in double precision (a spot's lit interval: see :func:`_ends`)."""
+    if light.spec.tint is not None:
+        return _tinted(medium, light)
     out = None
     for t_a, t_b in light.intervals:
         seg = _segment(medium, light, t_a, t_b)
         out = seg if out is None else [a + b for a, b in zip(out, seg)]
     return out
+
+
+def _tinted(medium: Medium, light: LitLight) -> list:
+    """:func:`radiance` of f = tint × shape (``spec.tint``: constant along each ray): the shape's
+    integral with sigma_s = 1, times sigma_s tint per channel (every stage is linear in sigma_s f). A
+    grey medium with a grey shape (one channel, no light path G) integrates one channel: the line
+    terms and the residual nodes' per-channel work once, not once per colour."""
+    spec = light.spec
+    F = type(light.geo.h)
+    nc = medium.channels()
+    n_a = len(spec.angular(*light.geo.point_v(F(1.0))[2:]))     # traced only to count channels
+    one = medium.grey and n_a == 1 and spec.transmit is None
+    angular = spec.angular
+    if not one and n_a != nc:
+        angular = lambda wl, cos: spec.angular(wl, cos) * nc   # noqa: E731  (a grey shape, per channel)
+    shape = replace(spec, angular=angular, tint=None)
+    R = radiance(Medium(medium.sigma_t, [F(1.0)] * (1 if one else nc)),
+                 LitLight(shape, light.geo, light.intervals, light.kinks))
+    return [dr.minimum((ss * tc) * R[0 if one else c], LARGE)
+            for c, (ss, tc) in enumerate(zip(medium.sigma_s, spec.tint))]
 
 
 def _segment(medium: Medium, light: LitLight, t_a, t_b) -> list:
@@ -352,20 +381,31 @@ def _branches(*values) -> bool:
     return not dr.grad_enabled(values)
 
 
-def _peak_breakpoints(geo, plan: FitPlan, g):
-    """Residual breakpoints (in v) at the peak of a narrow HG lobe: ``(near, far)``, rungs
-    ``k * width`` of :data:`~.light.PEAK_LADDER` (width = (1 - |g|)/(1 + |g|), the lobe's angular
-    width in v or w) on the near half for a forward lobe (peak at v -> 0), ``1/(k * width)`` on the far
-    half for a backward one (w -> 0). ``plan.ladder`` (Python) chooses how many; the positions come
-    from the detached ``g`` array, so a new g within a rung compiles no new kernel."""
+def _peak_breakpoints(geo, hv: _Halves, plan: FitPlan, g):
+    """Residual breakpoints (in v) at the peak of a narrow HG lobe, graded from the segment's end
+    nearest the peak, and where the lines start: ``(near, far, v_line_near, v_line_far)``.
+
+    The lobe's angular width in v (or w) is eps = (1 - |g|)/(1 + |g|) (:func:`~.light.hg_peak_width`):
+    f/(1+v^2) ~ (eps^2 + v^2)^(-3/2) has poles at v = ±i eps. A forward lobe (peak at v -> 0) gets
+    rungs s 4^k on the near half from s = max(v_a, eps); a backward one (w -> 0) rungs s / 4^k in v
+    on the far half from s = min(v_b, 1/eps); ``len(plan.ladder)`` of them (Python: enough to reach the
+    closest point from eps). Each piece between rungs spans a ratio 4 (at most) at distance >= eps
+    from the pole, so the product rule converges alike on every piece (Bernstein ellipse rho >= 3).
+    Graded from the segment's end, not from the peak (``k eps``), a segment that starts beyond the
+    peak leaves its top pieces empty, and :func:`_residual_v` skips empty pieces in primal passes.
+    The lines start (near) / end (far) at the top / bottom of the ladder graded from the peak
+    itself (:func:`_lines`), whatever the segment. The positions come from the detached ``g`` array,
+    so a new g within a rung count compiles no new kernel."""
     if not plan.ladder:
-        return [], []
+        return [], [], None, None
     F = type(geo.h)
     width = hg_peak_width(F(dr.detach(g)) if dr.is_array_v(g) else F(float(g)))
-    zero = 0.0 * geo.h                          # the ray batch's width
+    n = len(plan.ladder)
     if plan.forward:
-        return [k * width + zero for k in plan.ladder], []
-    return [], [1.0 / (k * width) + zero for k in plan.ladder]
+        s = dr.maximum(hv.v_a, width)
+        return [s * PEAK_RATIO ** k for k in range(n)], [], plan.ladder[-1] * width, None
+    s = dr.minimum(hv.v_b, 1.0 / width)                  # v_b = inf: the far half is unbounded
+    return [], [s * PEAK_RATIO ** -k for k in range(n)], None, 1.0 / (plan.ladder[-1] * width)
 
 
 def _kinks_v(geo, kinks) -> list:
@@ -416,7 +456,7 @@ def _chord(x0, f0, x1, f1, line_min):
     return a, b
 
 
-def _lines(geo, hv: _Halves, f: Angular, peak_near, peak_far, line_min, H_min) -> _Lines:
+def _lines(geo, hv: _Halves, f: Angular, line_near, line_far, line_min, H_min) -> _Lines:
     """Closed-form line terms' coefficients: the chord of f on each half, integrated exactly by the
     I/J terms. Hazard: a chord at or across the peak of a narrow HG lobe leaves a residual of the
     opposite sign, larger than f (float32 cancellation of line and residual, 2e-3 at g = 0.99 near
@@ -424,7 +464,7 @@ def _lines(geo, hv: _Halves, f: Angular, peak_near, peak_far, line_min, H_min) -
     the near line starts at v_l = v_a but not below the top of a forward lobe's ladder, and the far
     line ends at v_m = v_top (where e^{-H_min (v - v_f)} has fallen by e^{-X_RANGE}, or V_CAP v_f),
     not at v_b, and not beyond the bottom of a backward lobe's ladder."""
-    v_l = dr.clip(peak_near[-1], hv.v_a, hv.v_n) if peak_near else hv.v_a
+    v_l = dr.clip(line_near, hv.v_a, hv.v_n) if line_near is not None else hv.v_a
     f_l = f(*_at(geo.point_v(v_l)))
     f_n = f(*_at(geo.point_v(hv.v_n)))
     f_f = f(*_at(geo.point_v(hv.v_f)))
@@ -435,7 +475,7 @@ def _lines(geo, hv: _Halves, f: Angular, peak_near, peak_far, line_min, H_min) -
     r0, r1 = _chord(v_l, f_l, hv.v_n, f_n, line_min)
     v_top = dr.minimum(dr.minimum(hv.v_b, hv.v_f + X_RANGE / H_min), V_CAP * hv.v_f)
     w_T = -1.0 / v_top
-    v_m = dr.clip(peak_far[-1], hv.v_f, v_top) if peak_far else v_top
+    v_m = dr.clip(line_far, hv.v_f, v_top) if line_far is not None else v_top
     w_m = -1.0 / v_m
     f_m = f(*_at(geo.point_v(v_m)))
     s0, s1 = _chord(hv.w_f, f_f, w_m, f_m, line_min)
@@ -503,22 +543,25 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
     F = type(geo.h)
     f, plan, nc = spec.f, spec.plan, medium.channels()
     hv = _halves(geo, ends)
-    peak_near, peak_far = _peak_breakpoints(geo, plan, spec.g)
+    peak_near, peak_far, line_near, line_far = _peak_breakpoints(geo, hv, plan, spec.g)
     line_min, H_min = _line_min(geo, medium)
-    ln = _lines(geo, hv, f, peak_near, peak_far, line_min, H_min)
+    ln = _lines(geo, hv, f, line_near, line_far, line_min, H_min)
     bps_near, bps_far = _sort(kinks_v + peak_near), _sort(kinks_v + peak_far)
     ih = 1.0 / geo.h
     K = plan.degree
+    # pieces between breakpoints may be empty: skipped under symbolic ifs in primal passes (f's
+    # values stand for every parameter f reads)
+    skip = _branches(geo.h, medium.sigma_t, medium.sigma_s, ln.r0, ln.r1, ln.s0, ln.s1, ln.R_b)
     out = [F(0.0) for _ in range(nc)]
     for gi, st in enumerate(medium.sigma_t):
         H = st * geo.h
         e = _endpoint_terms(geo, hv, st, ih, plan.reduced)
         near = _residual_v(geo, st, H, f, K, hv.v_a, hv.v_n, bps_near,
-                           lambda v, c: ln.r0[c] + ln.r1[c] * v, nc, ih)
+                           lambda v, c: ln.r0[c] + ln.r1[c] * v, nc, ih, skip)
         far_v = _residual_v(geo, st, H, f, K, hv.v_f, ln.v_top, bps_far,
-                            lambda v, c: ln.s0[c] - ln.s1[c] / v, nc, ih)
+                            lambda v, c: ln.s0[c] - ln.s1[c] / v, nc, ih, skip)
         far_w = _residual_w(geo, st, H, f, K, ln.w_T, hv.w_b, bps_far,
-                            lambda w, c: ln.s0[c] + ln.s1[c] * w, ln.R_b, e.T_b, e.je_b, nc, ih)
+                            lambda w, c: ln.s0[c] + ln.s1[c] * w, ln.R_b, e.T_b, e.je_b, nc, ih, skip)
         for c in (range(nc) if medium.grey else [gi]):
             lin = ln.r0[c] * e.dI0 + ln.r1[c] * e.dI1 + ln.s0[c] * e.dJ0 + ln.s1[c] * e.dJ1
             resid = dr.select(hv.has_near, near[c], 0.0) + dr.select(hv.has_far, far_v[c] + far_w[c], 0.0)
@@ -528,69 +571,94 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
 # Residual integration
 # --------------------------------------------------------------------------------------------
 
-def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.0):
+def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.0, skip=False):
     """Sum over the pieces of [v_lo, v_hi] (split at bps) of int e^{-Hv}(f-l)/(1+v^2) dv,
-    times e^{-sigma_t t_h} (carried by T at each piece's low end), times ``ih`` (applied before T)."""
+    times e^{-sigma_t t_h} (carried by T at each piece's low end), times ``ih`` (applied before T).
+    ``skip``: pieces between breakpoints run under a symbolic ``if`` on being non-empty."""
     F = type(geo.h)
     edges = [v_lo] + [dr.clip(b, v_lo, v_hi) for b in bps] + [v_hi]
-    tau = angular.nodes(K)
     out = [F(0.0) for _ in range(nc)]
     for lo, hi in zip(edges[:-1], edges[1:]):
-        delta = 0.5 * (hi - lo)
-        c = 0.5 * (hi + lo)
-        x = H * delta
-        W = angular.product_weights(x, K)
-        t_lo = geo.point_v(lo)[0]
-        T_lo = dr.exp(-sigma_t * (t_lo + geo.r(t_lo)))
-        acc = [F(0.0) for _ in range(nc)]
-        for j, tj in enumerate(tau):
-            v = dr.fma(delta, tj, c)
-            t, xpos, wl, cos = geo.point_v(v)
-            fv = angular_fn(wl, cos, xpos)
-            inv = 1.0 / (1.0 + v * v)
-            for ch in range(nc):
-                acc[ch] = dr.fma(W[j], (fv[ch] - line(v, ch)) * inv, acc[ch])
+        piece = lambda lo, hi: _piece_v(geo, sigma_t, H, angular_fn, K, lo, hi, line, nc, ih)  # noqa: E731
+        part = _maybe_empty(piece, lo, hi, nc, skip and bool(bps))
         for ch in range(nc):
-            out[ch] += dr.select(delta > 0, ((delta * ih) * acc[ch]) * T_lo, 0.0)
+            out[ch] += part[ch]
     return out
 
 
-def _residual_w(geo, sigma_t, H, angular_fn, K, w_lo, w_hi, bps, line, R_b, T_b, s_b, nc, ih=1.0):
+def _maybe_empty(piece, lo, hi, nc, skip):
+    """``piece(lo, hi)`` (a list of nc Float, 0 where hi <= lo), under a symbolic ``if`` on hi > lo
+    when ``skip``: SIMD packets whose pieces are all empty skip its nodes."""
+    if not skip:
+        return piece(lo, hi)
+    return dr.if_stmt((lo, hi), hi > lo, piece, lambda lo, hi: [type(lo)(0.0) for _ in range(nc)])
+
+
+def _piece_v(geo, sigma_t, H, angular_fn, K, lo, hi, line, nc, ih):
+    """One piece [lo, hi] of :func:`_residual_v`: the exponential product rule, K+1 nodes."""
+    F = type(geo.h)
+    delta = 0.5 * (hi - lo)
+    c = 0.5 * (hi + lo)
+    W = angular.product_weights(H * delta, K)
+    T_lo = _T_v(geo, sigma_t, lo)
+    acc = [F(0.0) for _ in range(nc)]
+    for j, tj in enumerate(angular.nodes(K)):
+        v = dr.fma(delta, tj, c)
+        t, xpos, wl, cos = geo.point_v(v)
+        fv = angular_fn(wl, cos, xpos)
+        inv = 0.5 * cos.one_plus                 # 1/(1+v^2), formed by point_v
+        for ch in range(nc):
+            acc[ch] = dr.fma(W[j], (fv[ch] - line(v, ch)) * inv, acc[ch])
+    return [dr.select(delta > 0, ((delta * ih) * a) * T_lo, 0.0) for a in acc]
+
+
+def _residual_w(geo, sigma_t, H, angular_fn, K, w_lo, w_hi, bps, line, R_b, T_b, s_b, nc, ih=1.0,
+                skip=False):
     """Gauss–Legendre in w of T(t) R(w), R = (f - l)/(1+w^2), on [w_lo, w_hi] (the far tail),
     split at ``bps``. On the last piece (touching w_hi, where e^{H/w} steps to 0 as w -> 0 in thin
     media) the residual's end value R_b is integrated exactly,
     int e^{H/w} dw = [e^{H/w}(w + H s(Hv))] (s(x) = e^x E1(x), ``s_b`` = s(H v_b)), and the Gauss
     rule only sees R - R_b, which vanishes where the step is. Every term is times ``ih``, applied
-    before T."""
+    before T. ``skip``: the pieces run under a symbolic ``if`` on being non-empty."""
     F = type(geo.h)
     bw = [dr.select(b > 0, -1.0 / dr.maximum(b, V_MIN), NO_KINK_W) for b in bps]
     edges = [w_lo] + [dr.clip(b, w_lo, w_hi) for b in bw] + [w_hi]
-    tau, wts = angular.gauss_legendre(K + 1)
     out = [F(0.0) for _ in range(nc)]
     n_pieces = len(edges) - 1
     for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
-        last = i == n_pieces - 1
-        delta = 0.5 * (hi - lo)
-        c = 0.5 * (hi + lo)
-        for tj, wj in zip(tau, wts):
-            w = dr.minimum(dr.fma(delta, float(tj), c), -V_MIN)
-            t, xpos, wl, cos = geo.point_w(w)
-            T = dr.exp(-sigma_t * (t + geo.r(t)))
-            fv = angular_fn(wl, cos, xpos)
-            inv = 1.0 / (1.0 + w * w)
-            for ch in range(nc):
-                R = (fv[ch] - line(w, ch)) * inv
-                if last:
-                    R = R - R_b[ch]
-                out[ch] += dr.select(delta > 0, ((float(wj) * delta * ih) * R) * T, 0.0)
-        if last:
-            Hc = dr.maximum(H, H_VACUUM)
-            v_lo = -1.0 / dr.minimum(lo, -V_MIN)
-            T_lo = dr.exp(-sigma_t * (geo.point_w(lo)[0] + geo.r(geo.point_w(lo)[0])))
-            B0 = T_b * ((w_hi + Hc * s_b) * ih) - T_lo * ((lo + Hc * _s1(Hc * v_lo)) * ih)
-            for ch in range(nc):
-                out[ch] += dr.select(delta > 0, R_b[ch] * B0, 0.0)
-    return out
+        R_end = R_b if i == n_pieces - 1 else None
+        piece = lambda lo, hi: _piece_w(geo, sigma_t, angular_fn, K, lo, hi, line, R_end, nc, ih)  # noqa: E731
+        part = _maybe_empty(piece, lo, hi, nc, skip and bool(bps))
+        for ch in range(nc):
+            out[ch] += part[ch]
+    lo = edges[-2]
+    Hc = dr.maximum(H, H_VACUUM)
+    v_lo = -1.0 / dr.minimum(lo, -V_MIN)
+    T_lo = _T_v(geo, sigma_t, v_lo)
+    B0 = T_b * ((w_hi + Hc * s_b) * ih) - T_lo * ((lo + Hc * _s1(Hc * v_lo)) * ih)
+    return [o + dr.select(w_hi > lo, r * B0, 0.0) for o, r in zip(out, R_b)]
+
+
+def _piece_w(geo, sigma_t, angular_fn, K, lo, hi, line, R_end, nc, ih):
+    """One piece [lo, hi] of :func:`_residual_w`: Gauss–Legendre, K+1 nodes, of T R (of T (R - R_end)
+    on the last piece)."""
+    F = type(geo.h)
+    delta = 0.5 * (hi - lo)
+    c = 0.5 * (hi + lo)
+    tau, wts = angular.gauss_legendre(K + 1)
+    acc = [F(0.0) for _ in range(nc)]
+    for tj, wj in zip(tau, wts):
+        w = dr.minimum(dr.fma(delta, float(tj), c), -V_MIN)
+        t, xpos, wl, cos = geo.point_w(w)
+        T = _T_v(geo, sigma_t, -1.0 / w)
+        fv = angular_fn(wl, cos, xpos)
+        inv = 0.5 * cos.one_minus                # 1/(1+w^2), formed by point_w
+        for ch in range(nc):
+            R = (fv[ch] - line(w, ch)) * inv
+            if R_end is not None:
+                R = R - R_end[ch]
+            acc[ch] += ((float(wj) * delta * ih) * R) * T      # ih before T: no float32 underflow
+    return [dr.select(delta > 0, a, 0.0) for a in acc]
 
 
 def _sort(xs: list) -> list:

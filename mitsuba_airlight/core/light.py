@@ -28,6 +28,8 @@ G_SPLIT = 0.5
 #: the peak's breakpoint ladder, in multiples of the lobe's angular width in v, (1 - |g|)/(1 + |g|):
 #: each rung kept while it lies below v = 1 (the closest point), the first always
 PEAK_LADDER = (1.0, 4.0, 16.0, 64.0)
+#: the ratio between successive rungs of the ladder
+PEAK_RATIO = 4.0
 
 #: the angular function: ``f(wl, cos) -> list of Float per channel`` (``wl``: unit direction light ->
 #: scattering point, ``cos``: the :class:`~.geometry.Cosine` of mu = dot(direction to light, d))
@@ -84,7 +86,10 @@ class LightSpec:
     segment leaves the segment's medium (a light in another medium, in vacuum, or across a nested
     medium), G(x) = T_light(x) e^{sigma_t |x - p|} (:data:`Transmit`), carried by the residual fit with
     f (None: G = 1); ``crossings``: ``geo -> list of ray parameters`` (NaN = none) where G has kinks
-    (the light path crossing a boundary's edge)."""
+    (the light path crossing a boundary's edge). ``tint``: per-channel factors of f constant along
+    each ray (the light's intensity spectrum; a spot's on its axis): f = tint × angular × G, and
+    ``angular`` is then the shape alone, of one channel where it is grey (HG or isotropic phase), so
+    a grey medium integrates one channel, not one per colour (None: ``angular`` is all of f)."""
     p: object
     angular: Angular
     plan: FitPlan = field(default_factory=FitPlan)
@@ -93,6 +98,7 @@ class LightSpec:
     beam: Optional[Cone] = None
     transmit: Optional[Transmit] = None
     crossings: Optional[Callable[..., list]] = None
+    tint: Optional[list] = None
 
     def f(self, wl, cos, x):
         """f G at the scattering point ``x`` (direction ``wl`` from the light, cosine ``cos``)."""

@@ -349,9 +349,13 @@ class LightParams:
         """The radiant intensity toward the unit direction ``wl`` (light -> x): the spot's falloff in
         closed form (1 inside ``beam``, linear in angle to 0 at ``cutoff``: Mitsuba's, verified in
         tests/test_reference.py), so the fit nodes do not each pay a full emitter query."""
+        return self.I0 if not self.is_spot else self.I0 * self.falloff(wl)
+
+    def falloff(self, wl):
+        """The intensity toward ``wl`` relative to ``I0``: a spot's falloff, 1 for a point light."""
         if not self.is_spot:
-            return self.I0
-        return self.I0 * angular.spot_falloff(dr.dot(wl, self.axis), self.cutoff, self.beam)
+            return mi.Float(1.0)
+        return angular.spot_falloff(dr.dot(wl, self.axis), self.cutoff, self.beam)
 
     def cones(self, beam_edge: bool):
         """The spot's (cutoff, beam) :class:`~mitsuba_airlight.core.light.Cone` (beam None without a
@@ -393,16 +397,19 @@ def light_spec(prm: LightParams, beam_edge: bool, mm: "MediumModel", d, waveleng
     along paths inside the medium, else ``degree``, ``reduced`` and the HG peak split for the medium's
     g. ``transmit``/``crossings``: the light path's G and its kinks where the light reaches ``mm``
     through other media (:meth:`MediumModel.lit_through`)."""
+    tint = spectrum_channels(prm.I0)
     if mm.isotropic and not prm.is_spot:
-        I = spectrum_channels(prm.I0)
-        f = lambda wl, cos: [x * angular.INV_FOURPI for x in I]  # noqa: E731
+        f = lambda wl, cos: [mi.Float(angular.INV_FOURPI)]  # noqa: E731
         plan = FitPlan(exact=True) if transmit is None else FitPlan.of(None, degree, reduced)
-        return LightSpec(prm.p, f, plan, transmit=transmit, crossings=crossings)
+        return LightSpec(prm.p, f, plan, transmit=transmit, crossings=crossings, tint=tint)
     rho = phase_fn(mm.phase, d, wavelengths, active)
     cutoff, beam = prm.cones(beam_edge)
-    return LightSpec(prm.p, lambda wl, cos: spectrum_channels(prm.intensity(wl) * rho(-wl, cos)),
+    # the shape: the phase function (one channel for HG and isotropic phase), times a spot's falloff
+    shape = ((lambda wl, cos: rho(-wl, cos)) if not prm.is_spot else
+             (lambda wl, cos: prm.falloff(wl) * rho(-wl, cos)))
+    return LightSpec(prm.p, lambda wl, cos: spectrum_channels(shape(wl, cos)),
                      FitPlan.of(mm.hg_g(), degree, reduced), g=mm.hg_g_array(), cutoff=cutoff, beam=beam,
-                     transmit=transmit, crossings=crossings)
+                     transmit=transmit, crossings=crossings, tint=tint)
 
 
 def phase_fn(phase, d, wavelengths, active=True):

@@ -569,6 +569,54 @@ def test_spot_cone_crossings_relative_vs_angles(double):
                 assert abs(math.atan(gu) - math.atan(wu)) <= tol, (i, angle, gu, wu)
 
 
+@pytest.mark.parametrize("angle", [3.0, 20.0, 60.0, 89.0])
+def test_cone_may_meet_is_conservative_and_sharp(angle):
+    """``angular.cone_may_meet`` (the light loop's float32 pre-test) against the largest cosine to the
+    axis over the segment seen from the light, brute force in float64 (20001 directions spaced evenly in
+    angle along the arc, 1e-8 from the maximum): true wherever the segment meets the cone (also where
+    ``cone_interval`` finds it lit), false wherever it misses by more than twice ``MEET_SLACK``, except
+    segments that pass within 1e-2 rad of the light (seen from it), which it keeps; rays near the
+    light, through it, grazing the cone, bounded and unbounded."""
+    from drjit.llvm.ad import Array3f, Array3f64, Float, Float64
+    rng = np.random.default_rng(int(angle))
+    n = 400
+    p = np.array([0.3, -0.2, 0.5])
+    axis = hard_rays.unit(np.array([0.2, -1.0, 0.3]))
+    o = rng.uniform(-3, 3, (n, 3))
+    d = rng.normal(size=(n, 3))
+    d[::7] = p - o[::7] + rng.normal(size=(len(d[::7]), 3)) * 1e-4    # close to (or through) the light
+    k = len(d[1::3])                                                  # toward the cone's rim at 2
+    rim = hard_rays.unit(np.cross(axis, rng.normal(size=(k, 3)))) * (2 * math.tan(math.radians(angle)))
+    d[1::3] = p + 2 * axis + rim * rng.uniform(0.5, 1.5, (k, 1)) - o[1::3]
+    o[3::11] = p + rng.normal(size=(len(o[3::11]), 3)) * 1e-3           # the camera next to it
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o, d = f32(o), f32(d)
+    tb = np.where(rng.uniform(size=n) < 0.5, np.inf, rng.uniform(0.1, 6, n))
+    c = math.cos(math.radians(angle))
+    vec = lambda x, A, F: A(*(F(np.ascontiguousarray(x[:, k])) for k in range(3)))  # noqa: E731
+    got = angular.cone_may_meet(vec(o, Array3f, Float), vec(d, Array3f, Float), Float(0.0),
+                                Float(tb.astype(np.float32)), Array3f(*map(float, p)), Array3f(*map(float, axis)),
+                                c).numpy()
+    t_in, t_out = angular.cone_interval(vec(o, Array3f64, Float64), vec(d, Array3f64, Float64),
+                                        Array3f64(*map(float, p)), Array3f64(*map(float, axis)), c, Float64(0.0),
+                                        Float64(tb))
+    lit = t_out.numpy() > t_in.numpy()
+    best, arc = np.empty(n), np.empty(n)
+    for i in range(n):
+        e_a = hard_rays.unit(o[i] - p)
+        e_b = d[i] if np.isinf(tb[i]) else hard_rays.unit(o[i] + tb[i] * d[i] - p)
+        om = arc[i] = math.acos(np.clip(e_a @ e_b, -1, 1))
+        s = np.linspace(0.0, 1.0, 20001)[:, None]
+        dirs = e_a * (1 - s) + e_b * s if om < 1e-9 else \
+            (np.sin((1 - s) * om) * e_a + np.sin(s * om) * e_b) / math.sin(om)
+        best[i] = np.max(dirs @ axis / np.linalg.norm(dirs, axis=1))
+    meets = best >= c - 1e-7
+    misses = (best < c - 2 * angular.MEET_SLACK) & (arc < math.pi - 1e-2)
+    assert meets.sum() >= 20 and misses.sum() >= 20, (meets.sum(), misses.sum())
+    assert np.all(got[meets]) and np.all(got[lit])
+    assert not np.any(got[misses]), np.flatnonzero(got & misses)
+
+
 def test_spot_ray_parallel_to_a_generator_and_tangent():
     """A ray parallel to a cone generator (one root at infinity) and rays tangent to the cone (double
     root): finite, and as the reference."""

@@ -158,15 +158,16 @@ def hg(cos, g):
     return INV_FOURPI * (a * b) / (denom * dr.sqrt(denom))
 
 
-def spot_falloff(cos_theta, cutoff, beam):
+def spot_falloff(cos_theta, cutoff, beam, cosines=None):
     """Mitsuba's spot falloff: 1 inside ``beam`` (radians), linear in angle to 0 at ``cutoff``.
-    The angles may be floats or (opaque) arrays.
+    The angles may be floats or (opaque) arrays; ``cosines``: their (cos cutoff, cos beam) if the
+    caller has them (the core evaluates f at every node: formed once, they are traced once).
 
     The regions are decided on the cosine (as Mitsuba's plugin and the reference do, and as
     :func:`cone_interval` clips), and the angle of the linear part is taken of the cosine clipped
     to ``[cos cutoff, cos beam]``, where it is used: ``acos`` has an infinite derivative at ±1, and
     every lane's derivative stays finite this way, also in the lanes the select discards."""
-    cos_cut, cos_beam = dr.cos(cutoff), dr.cos(beam)
+    cos_cut, cos_beam = (dr.cos(cutoff), dr.cos(beam)) if cosines is None else cosines
     lo = dr.maximum(cos_cut, -1.0 + 1e-7)
     c_lin = dr.clip(cos_theta, lo, dr.maximum(dr.minimum(cos_beam, 1.0 - 1e-7), lo))
     lin = (cutoff - dr.acos(c_lin)) / dr.maximum(cutoff - beam, 1e-12)
@@ -250,6 +251,45 @@ def cone_crossings(o, d, p, axis, cos_angle, geo=None, double=False):
         t = _t_of_u(geo, u, double)
         out.append(dr.select(ok, t, type(t)(dr.nan)))
     return out
+
+
+#: slack of :func:`cone_may_meet` on the cosine: float32 rounding of its unit vectors is ~1e-7
+MEET_SLACK = 1e-4
+#: ... and below this squared sine of the arc (seen from the light) its plane is not resolved in float32
+ARC_SIN2 = 1e-5
+
+
+def cone_may_meet(o, d, t_a, t_b, p, axis, cos_angle):
+    """Whether the segment [t_a, t_b] of the ray o + t d may meet the cone {x : angle(x - p, axis) <=
+    acos(cos_angle)} (unit ``axis``, half-angle <= 90 deg): a conservative float32 test (false only
+    where the segment misses the cone by more than :data:`MEET_SLACK` in cosine), to skip a spot's
+    double-precision cone interval (:func:`cone_interval`) for SIMD packets its cone does not reach.
+
+    Seen from p the segment is an arc of the great circle in the plane of p and the ray line, from
+    e_a = (x(t_a) - p)/|.| to e_b (d for t_b = inf), shorter than pi. The largest cosine to the axis
+    on it is that of the axis projected into the plane, q, where q lies on the arc, else the larger
+    of its ends'. A ray line through p or the camera at the light (no arc) is kept."""
+    x_a = o + t_a * d - p
+    fin = dr.isfinite(t_b)
+    x_b = dr.select(fin, o + dr.select(fin, t_b, 0.0) * d - p, d)
+    n_a, n_b = dr.norm(x_a), dr.norm(x_b)
+    e_a = x_a / dr.maximum(n_a, 1e-30)
+    e_b = x_b / dr.maximum(n_b, 1e-30)
+    m = dr.cross(e_a, e_b)
+    sin2 = dr.squared_norm(m)
+    am = dr.dot(axis, m)
+    a_p = axis * sin2 - am * m                         # axis projected into the plane, times |m|^2
+    on_arc = (dr.dot(dr.cross(e_a, a_p), m) >= 0.0) & (dr.dot(dr.cross(a_p, e_b), m) >= 0.0)
+    # cos to q = |a_p| / |m|^2 = sqrt(1 - (a.m)^2 / |m|^2)
+    cos_q = dr.sqrt(dr.maximum(1.0 - am * am / dr.maximum(sin2, 1e-30), 0.0))
+    best = dr.maximum(dr.dot(axis, e_a), dr.dot(axis, e_b))
+    # below ARC_SIN2 the plane's normal m (rounding ~1.2e-7 / sin) is too uncertain for q: a short
+    # arc's interior exceeds its ends' cosine by at most sin^2 / 8 (added, generously), a near-pi
+    # arc (the ray passing within ~3e-3 rad of the light, seen from it) is kept
+    wide = sin2 >= ARC_SIN2
+    best = dr.select(wide & on_arc, dr.maximum(best, cos_q), dr.select(wide, best, best + 0.25 * sin2))
+    degenerate = (n_a < 1e-6 * (dr.abs(t_a) + 1.0)) | (~wide & (dr.dot(e_a, e_b) < 0.0))
+    return degenerate | (best >= cos_angle - MEET_SLACK)
 
 
 def cone_interval(o, d, p, axis, cos_angle, t_a, t_b, geo=None, double=False):

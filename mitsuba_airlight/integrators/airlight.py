@@ -232,6 +232,15 @@ class AirlightIntegrator(AnalyticBase):
 
         def light(i):
             prm = stack.gather(i)
+            if not prm.is_spot:
+                return lit_light(i, prm)
+            # packets the spot's cone cannot reach skip its double-precision geometry (the street's
+            # 16 lamps: 72 of its 173 ms of kernels at 512^2)
+            near = active & prm.may_reach(o, d, t_a, t_b)
+            return dr.if_stmt((i, near), near, lambda i, near: lit_light(i, prm),
+                              lambda i, near: dr.zeros(mi.Spectrum, dr.width(near)))
+
+        def lit_light(i, prm):
             spec = light_spec(prm, beam_edge, mm, d, wavelengths, True, self.degree, self.reduced)
             geo = spec.geometry(o, d)
             t_in, t_out = spec.lit_interval(geo, t_a, t_b)

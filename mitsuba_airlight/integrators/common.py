@@ -15,7 +15,8 @@ import mitsuba as mi
 from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.lanes import loop_sum
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
-                                          _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
+                                          _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients,
+                                          one_render, traverse)
 
 
 class AnalyticBase(mi.SamplingIntegrator):
@@ -79,7 +80,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         def frame():
             model = self.model(scene)
             with model.hold_host_values() as held:
-                self._gradients = tracks_gradients(mi.traverse(scene))
+                self._gradients = tracks_gradients(traverse(scene))
                 self._refresh_occluders()
                 key = (held, tuple(self._occluder_key(lm) for lm in model.lights))
                 self._prepared = self.traces_without_host_reads(model)
@@ -185,7 +186,8 @@ class AnalyticBase(mi.SamplingIntegrator):
             self._refresh_occluders()
         self._in_render = True
         try:
-            return super().render(scene, sensor, seed, spp, develop, evaluate)
+            with one_render():        # no parameter changes within: each plugin traversed once
+                return super().render(scene, sensor, seed, spp, develop, evaluate)
         finally:
             self._in_render = False
 
@@ -305,7 +307,7 @@ class AnalyticBase(mi.SamplingIntegrator):
             self._refresh_occluders()              # called directly, not through render()
         self._fresh = False
         if not getattr(self, "_prepared", False):  # (prepare_frame read it for this frame)
-            self._gradients = tracks_gradients(mi.traverse(scene))
+            self._gradients = tracks_gradients(traverse(scene))
         # re-validate parameters that params.update() may have changed
         for obj in model.media + model.lights:
             obj.validate()

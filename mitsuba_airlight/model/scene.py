@@ -14,6 +14,7 @@ lighting of surfaces (``surface_direct``) is in ``integrators.common``.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, field
 from typing import List, Optional
@@ -50,6 +51,36 @@ def _values(x) -> np.ndarray:
 #: host values held for a frame (``SceneModel.hold_host_values``): (id(model object), name) -> value;
 #: None when not held (every call reads the plugins' current parameters)
 _HELD = None
+
+
+#: ``mi.traverse`` of each plugin during one render (:func:`one_render`): id -> (plugin, parameters);
+#: None outside a render, where every call traverses (``params.update()`` may have changed them)
+_TRAVERSED = None
+
+
+def traverse(plugin):
+    """``mi.traverse(plugin)``, once per plugin and render inside :func:`one_render` (a traversal costs
+    ~60 us of Python, and a frame of the lighthouse asked for 52 of them)."""
+    if _TRAVERSED is None:
+        return mi.traverse(plugin)
+    hit = _TRAVERSED.get(id(plugin))
+    if hit is None or hit[0] is not plugin:
+        hit = _TRAVERSED[id(plugin)] = (plugin, mi.traverse(plugin))
+    return hit[1]
+
+
+@contextlib.contextmanager
+def one_render():
+    """A scope in which no parameter changes (one ``render`` call): :func:`traverse` reuses its
+    traversals. Nested scopes share the outermost one's."""
+    global _TRAVERSED
+    outer = _TRAVERSED
+    if outer is None:
+        _TRAVERSED = {}
+    try:
+        yield
+    finally:
+        _TRAVERSED = outer
 
 
 def _host_value(fn):
@@ -105,7 +136,7 @@ class MediumModel:
         if name == ISOTROPIC:
             return True
         if name == HG:
-            g = mi.traverse(self.phase)["g"]
+            g = traverse(self.phase)["g"]
             return not dr.grad_enabled(g) and float(_values(g)[0]) == 0.0
         return False
 
@@ -114,16 +145,16 @@ class MediumModel:
         """HG asymmetry as a Python float, None for other phases."""
         if self.phase.class_name() != HG:
             return None
-        return float(_values(mi.traverse(self.phase)["g"])[0])
+        return float(_values(traverse(self.phase)["g"])[0])
 
     def hg_g_array(self):
         """HG asymmetry as the plugin's own (opaque) array, None for other phases."""
         if self.phase.class_name() != HG:
             return None
-        return mi.Float(mi.traverse(self.phase)["g"])
+        return mi.Float(traverse(self.phase)["g"])
 
     def params(self):
-        return mi.traverse(self.medium)
+        return traverse(self.medium)
 
     @_host_value
     def grey(self) -> bool:
@@ -203,7 +234,7 @@ class LightModel:
         return self.emitter.class_name() == "SpotLight"
 
     def params(self):
-        return mi.traverse(self.emitter)
+        return traverse(self.emitter)
 
     def position(self):
         p = self.params()
@@ -355,14 +386,31 @@ class LightParams:
         """The intensity toward ``wl`` relative to ``I0``: a spot's falloff, 1 for a point light."""
         if not self.is_spot:
             return mi.Float(1.0)
-        return angular.spot_falloff(dr.dot(wl, self.axis), self.cutoff, self.beam)
+        return angular.spot_falloff(dr.dot(wl, self.axis), self.cutoff, self.beam, self.cosines())
+
+    def may_reach(self, o, d, t_a, t_b):
+        """Whether the light may reach the segments [t_a, t_b] of the rays (o, d): a spot's cone
+        (conservative, float32: :func:`~mitsuba_airlight.core.angular.cone_may_meet`); True for a point
+        light."""
+        if not self.is_spot:
+            return dr.full(mi.Bool, True, dr.width(o))
+        return angular.cone_may_meet(o, d, t_a, t_b, self.p, self.axis, self.cosines()[0])
+
+    def cosines(self):
+        """(cos cutoff, cos beam) of a spot, formed once per parameter set (f is evaluated at every
+        fit node: once, they are traced once)."""
+        c = self.__dict__.get("_cosines")
+        if c is None:
+            c = self.__dict__["_cosines"] = (dr.cos(self.cutoff), dr.cos(self.beam))
+        return c
 
     def cones(self, beam_edge: bool):
         """The spot's (cutoff, beam) :class:`~mitsuba_airlight.core.light.Cone` (beam None without a
         beam edge, both None for a point light)."""
         if not self.is_spot:
             return None, None
-        return spot_cones(self.axis, self.cutoff, self.beam, beam_edge)
+        cos_cut, cos_beam = self.cosines()
+        return Cone(self.axis, cos_cut), (Cone(self.axis, cos_beam) if beam_edge else None)
 
 
 def spot_cones(axis, cutoff, beam, beam_edge: bool):
@@ -423,7 +471,7 @@ def phase_fn(phase, d, wavelengths, active=True):
     if name == ISOTROPIC:
         return lambda to_light, cos: mi.Float(angular.INV_FOURPI)
     if name == HG:
-        g = broadcast(mi.Float(mi.traverse(phase)["g"]), dr.width(d))
+        g = broadcast(mi.Float(traverse(phase)["g"]), dr.width(d))
         return lambda to_light, cos: angular.hg(cos, g)
     return lambda to_light, cos: phase_value(phase, d, d + to_light, to_light, wavelengths, active)
 

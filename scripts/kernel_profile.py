@@ -25,7 +25,9 @@ the difference to the full kernel:
   (``k eps``, graded from the peak rather than from the segment's end, as before issue 15's last
   session); a slightly different image (the same fit error bound, README degree table);
 * ``distance per node``: the same image to float32 rounding, each residual node's transmittance
-  from t + r(t) with r in double precision (``dual._T``) instead of t + r = t_h + h v (``dual._T_v``).
+  from t + r(t) with r in double precision (``dual._T``) instead of t + r = t_h + h v (``dual._T_v``);
+* ``no cone pre-test``: the same image, the light loop evaluating every spot's double-precision cone
+  interval for every ray (``LightParams.may_reach`` always true).
 
 The "no ..." variants compute wrong images: they only measure what each stage costs. Also prints, for
 the full kernel, the share of the frame that is kernel execution against the Python tracing of the
@@ -71,6 +73,7 @@ def main(argv=None) -> int:
     ensure_variant("llvm_ad_rgb")
     from mitsuba_airlight.core import dual, special
     from mitsuba_airlight.integrators import common
+    from mitsuba_airlight.model import scene as scene_model
 
     scene = mi.load_file(a.scene, res_x=a.res, res_y=a.res, spp=1)
 
@@ -105,6 +108,9 @@ def main(argv=None) -> int:
         # ... and each residual node's transmittance from the distance r(t) in double precision
         ("distance per node", {"type": "airlight"},
          [(dual, "_T_v", lambda geo, st, v: dual._T(geo, st, geo.point_v(v)[0]))]),
+        # ... and the light loop runs every spot's double-precision geometry for every ray
+        ("no cone pre-test", {"type": "airlight"},
+         [(scene_model.LightParams, "may_reach", lambda self, o, d, t_a, t_b: dr.full(mi.Bool, True, dr.width(o)))]),
     ]
     integs = {name: mi.load_dict(props) for name, props, _ in variants}
 

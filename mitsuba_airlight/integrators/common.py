@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.lanes import loop_sum
@@ -64,8 +65,18 @@ class AnalyticBase(mi.SamplingIntegrator):
         if self._occluders is not None and self._occluders.any:
             self._occluders = self._occluders.refreshed()
             now = self._occluders.rest_now()
-            self._light_occluders = {id(lm): self._occluders.for_light(*cone, rest_now=now)
-                                     for lm, cone in zip(self._model.lights, self._model.host_cones())}
+            # each light's share, again only where the light or an occluder moved (the street's 16
+            # lamps took 27 ms of host work per frame): keyed on the host geometry it is made of
+            shapes = np.concatenate([np.ravel(a) for balls, _ in now for a in balls]).tobytes() if now else b""
+            seen = self.__dict__.setdefault("_for_light_cache", {})
+            if len(seen) > 4 * len(self._model.lights) + 16:
+                seen.clear()
+            self._light_occluders = {}
+            for lm, cone in zip(self._model.lights, self._model.host_cones()):
+                key = (id(self._occluders), _cone_key(cone), shapes)
+                if key not in seen:
+                    seen[key] = (self._occluders, self._occluders.for_light(*cone, rest_now=now))
+                self._light_occluders[id(lm)] = seen[key][1]
 
     def prepare_frame(self, scene):
         """A context for one frame traced without reading anything back to the host (``dr.freeze``
@@ -366,6 +377,12 @@ class AnalyticBase(mi.SamplingIntegrator):
         medium[transition] = si.target_medium(ray.d)
         ray[passthrough] = si.spawn_ray(ray.d)
         return passthrough
+
+
+def _cone_key(cone) -> tuple:
+    """A light's host cone (position, axis, cutoff; None for a point light's) as a hashable key."""
+    p, axis, cutoff = cone
+    return (tuple(np.ravel(p)), None if axis is None else tuple(np.ravel(axis)), cutoff)
 
 
 def surface_direct(scene, model, si, medium, active, crossings, loop: bool = False):

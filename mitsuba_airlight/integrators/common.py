@@ -16,8 +16,8 @@ import numpy as np
 from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.lanes import loop_sum
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
-                                          _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients,
-                                          one_render, traverse)
+                                          _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
+from mitsuba_airlight.model.params import one_render, traverse
 
 
 class AnalyticBase(mi.SamplingIntegrator):
@@ -192,15 +192,15 @@ class AnalyticBase(mi.SamplingIntegrator):
         # call changed that trace (host reads mid-trace), so render 2 compiled a second kernel.
         # (Mitsuba's render(scene, index) calls render(scene, sensor) back: prepare once; a frame
         # prepared by prepare_frame() reads nothing back here)
-        if not getattr(self, "_in_render", False) and not getattr(self, "_prepared", False):
-            self.model(scene)
-            self._refresh_occluders()
-        self._in_render = True
-        try:
-            with one_render():        # no parameter changes within: each plugin traversed once
+        with one_render():            # no parameter changes within: each plugin traversed once
+            if not getattr(self, "_in_render", False) and not getattr(self, "_prepared", False):
+                self.model(scene)
+                self._refresh_occluders()
+            self._in_render = True
+            try:
                 return super().render(scene, sensor, seed, spp, develop, evaluate)
-        finally:
-            self._in_render = False
+            finally:
+                self._in_render = False
 
     # -- derivatives (mi.render(scene, params) routes dr.forward / dr.backward here) --
     #

@@ -14,7 +14,6 @@ lighting of surfaces (``surface_direct``) is in ``integrators.common``.
 """
 from __future__ import annotations
 
-import contextlib
 import math
 from dataclasses import dataclass, field
 from typing import List, Optional
@@ -25,6 +24,7 @@ import numpy as np
 
 from mitsuba_airlight.core import angular
 from mitsuba_airlight.model.lanes import stacked
+from mitsuba_airlight.model.params import traverse
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
 from mitsuba_airlight.core.geometry import Geometry
@@ -51,36 +51,6 @@ def _values(x) -> np.ndarray:
 #: host values held for a frame (``SceneModel.hold_host_values``): (id(model object), name) -> value;
 #: None when not held (every call reads the plugins' current parameters)
 _HELD = None
-
-
-#: ``mi.traverse`` of each plugin during one render (:func:`one_render`): id -> (plugin, parameters);
-#: None outside a render, where every call traverses (``params.update()`` may have changed them)
-_TRAVERSED = None
-
-
-def traverse(plugin):
-    """``mi.traverse(plugin)``, once per plugin and render inside :func:`one_render` (a traversal costs
-    ~60 us of Python, and a frame of the lighthouse asked for 52 of them)."""
-    if _TRAVERSED is None:
-        return mi.traverse(plugin)
-    hit = _TRAVERSED.get(id(plugin))
-    if hit is None or hit[0] is not plugin:
-        hit = _TRAVERSED[id(plugin)] = (plugin, mi.traverse(plugin))
-    return hit[1]
-
-
-@contextlib.contextmanager
-def one_render():
-    """A scope in which no parameter changes (one ``render`` call): :func:`traverse` reuses its
-    traversals. Nested scopes share the outermost one's."""
-    global _TRAVERSED
-    outer = _TRAVERSED
-    if outer is None:
-        _TRAVERSED = {}
-    try:
-        yield
-    finally:
-        _TRAVERSED = outer
 
 
 def _host_value(fn):

@@ -52,6 +52,7 @@ import mitsuba as mi
 import numpy as np
 
 from mitsuba_airlight.core.dual import _sort
+from mitsuba_airlight.model.params import traverse
 
 #: coplanarity and convexity tolerance, as a fraction of the shape's bounding-box diagonal: Mitsuba's
 #: meshes store float32 vertices (relative rounding 6e-8), and a face bent by more than 1e-5 of the
@@ -436,7 +437,7 @@ def _convex_piece(v, tri, merged, name, shape) -> ConvexShape | None:
 
 
 def _sphere_of(shape, name):
-    to_world = mi.traverse(shape)["to_world"]
+    to_world = traverse(shape)["to_world"]
     m = np.array(to_world.matrix, dtype=np.float64).reshape(4, 4)
     axes = np.linalg.norm(m[:3, :3], axis=0)
     if np.ptp(axes) > 1e-6 * axes.max():      # an ellipsoid: not handled here
@@ -449,7 +450,7 @@ def tube_of(shape, name=None, m=None):
     :class:`ConvexShape`, or None when its transform is not a rotation with a uniform radius scale;
     ``m``: its to_world matrix when already read."""
     if m is None:
-        m = np.array(mi.traverse(shape)["to_world"].matrix, dtype=np.float64).reshape(4, 4)
+        m = np.array(traverse(shape)["to_world"].matrix, dtype=np.float64).reshape(4, 4)
     ex, ey, ez = m[:3, 0], m[:3, 1], m[:3, 2]
     r, length = float(np.linalg.norm(ex)), float(np.linalg.norm(ez))
     if r <= 0 or length <= 0 or abs(float(np.linalg.norm(ey)) - r) > 1e-6 * r or \

@@ -57,6 +57,7 @@ from mitsuba_airlight.core.geometry import Geometry
 from mitsuba_airlight.errors import SceneError
 from mitsuba_airlight.model import shadow_volumes
 from mitsuba_airlight.model.lanes import compacted, stacked
+from mitsuba_airlight.model.params import traverse
 
 #: the segment's end points are tested this fraction of the angle range inside the segment: a segment
 #: ending on a surface would otherwise test visibility from the surface itself
@@ -221,7 +222,7 @@ def covering_balls(shapes, tubes: bool = False) -> list:
     analytic = [s for s in shapes if not s.is_mesh() and s.class_name() in ("Cylinder", "Disk", "Sphere")]
     mats = {}
     if analytic:
-        both = np.array(stacked([mi.traverse(s)["to_world"].matrix for s in analytic]), dtype=float)
+        both = np.array(stacked([traverse(s)["to_world"].matrix for s in analytic]), dtype=float)
         mats = {id(s): both[..., j] for j, s in enumerate(analytic)}
     out = []
     for s in shapes:

@@ -1,0 +1,43 @@
+"""Scene parameters as the model reads them: ``mi.traverse`` once per plugin and render.
+
+A traversal costs ~60 us of Python, and one frame of the lighthouse asked for 52 (the model reads
+each light's and medium's current parameters wherever it needs them). Inside :func:`one_render`
+(one ``render`` call, in which no parameter changes) :func:`traverse` reuses them; outside it, every
+call traverses again (``params.update()`` may have changed the values).
+
+Imports Mitsuba only (the model's modules build on it).
+"""
+from __future__ import annotations
+
+import contextlib
+
+import mitsuba as mi
+
+#: ``mi.traverse`` of each plugin during one render (:func:`one_render`): id -> (plugin, parameters);
+#: None outside a render, where every call traverses (``params.update()`` may have changed them)
+_TRAVERSED = None
+
+
+def traverse(plugin):
+    """``mi.traverse(plugin)``, once per plugin and render inside :func:`one_render` (a traversal costs
+    ~60 us of Python, and a frame of the lighthouse asked for 52 of them)."""
+    if _TRAVERSED is None:
+        return mi.traverse(plugin)
+    hit = _TRAVERSED.get(id(plugin))
+    if hit is None or hit[0] is not plugin:
+        hit = _TRAVERSED[id(plugin)] = (plugin, mi.traverse(plugin))
+    return hit[1]
+
+
+@contextlib.contextmanager
+def one_render():
+    """A scope in which no parameter changes (one ``render`` call): :func:`traverse` reuses its
+    traversals. Nested scopes share the outermost one's."""
+    global _TRAVERSED
+    outer = _TRAVERSED
+    if outer is None:
+        _TRAVERSED = {}
+    try:
+        yield
+    finally:
+        _TRAVERSED = outer

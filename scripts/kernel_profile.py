@@ -20,7 +20,9 @@ the difference to the full kernel:
   bounded segment's end terms and selecting (``dual._branches`` false: what derivative passes do);
 * ``left half traced``: the same image, E1 tracing its left-half-plane regions as well;
 * ``pieces not skipped``: the same image, every lane evaluating every residual piece, empty ones included
-  (``dual._maybe_empty`` without its symbolic ``if``);
+  (unrolled, ``dual._maybe_empty`` without its symbolic ``if``);
+* ``pieces unrolled``: the same image, the residual pieces traced one by one, each under its ``if``
+  (``dual.LOOP_PIECES`` false), not in one symbolic loop;
 * ``ladder from the peak``: an HG peak's residual breakpoints at fixed multiples of the lobe width
   (``k eps``, graded from the peak rather than from the segment's end, as before issue 15's last
   session); a slightly different image (the same fit error bound, README degree table);
@@ -103,7 +105,8 @@ def main(argv=None) -> int:
          [(dual, "_S", lambda C, Hc, v: special.e1_scaled(C(Hc * v, Hc))),
           (dual, "_s1", lambda x: special.e1_scaled(dr.maximum(x, dual.H_VACUUM)))]),
         ("pieces not skipped", {"type": "airlight"},
-         [(dual, "_maybe_empty", lambda piece, lo, hi, nc, skip: piece(lo, hi))]),
+         [(dual, "_maybe_empty", lambda piece, lo, hi, nc, skip: piece(lo, hi)), (dual, "LOOP_PIECES", False)]),
+        ("pieces unrolled", {"type": "airlight"}, [(dual, "LOOP_PIECES", False)]),
         ("ladder from the peak", {"type": "airlight"}, [(dual, "_peak_breakpoints", _ladder_from_peak)]),
         # ... and each residual node's transmittance from the distance r(t) in double precision
         ("distance per node", {"type": "airlight"},

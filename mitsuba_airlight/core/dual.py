@@ -574,16 +574,57 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
 def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.0, skip=False):
     """Sum over the pieces of [v_lo, v_hi] (split at bps) of int e^{-Hv}(f-l)/(1+v^2) dv,
     times e^{-sigma_t t_h} (carried by T at each piece's low end), times ``ih`` (applied before T).
-    ``skip``: pieces between breakpoints run under a symbolic ``if`` on being non-empty."""
-    F = type(geo.h)
+    ``skip``: the pieces in a symbolic loop, each under a symbolic ``if`` on being non-empty
+    (:func:`_sum_pieces`)."""
     edges = [v_lo] + [dr.clip(b, v_lo, v_hi) for b in bps] + [v_hi]
-    out = [F(0.0) for _ in range(nc)]
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        piece = lambda lo, hi: _piece_v(geo, sigma_t, H, angular_fn, K, lo, hi, line, nc, ih)  # noqa: E731
-        part = _maybe_empty(piece, lo, hi, nc, skip and bool(bps))
-        for ch in range(nc):
-            out[ch] += part[ch]
-    return out
+    return _sum_pieces(lambda lo, hi, last: _piece_v(geo, sigma_t, H, angular_fn, K, lo, hi, line, nc, ih),
+                       edges, nc, skip)
+
+
+#: primal passes integrate a half's residual pieces in one symbolic loop (:func:`_sum_pieces`)
+LOOP_PIECES = True
+
+
+def _sum_pieces(piece, edges, nc, skip):
+    """Σ over the pieces [edges[k], edges[k+1]] of ``piece(lo, hi, last)`` (a list of nc Float, 0
+    where hi <= lo; ``last``: the piece is the last one, a Python bool or, in the loop, a Bool).
+
+    With ``skip`` (primal passes) and more than one piece: one symbolic loop over the pieces, each
+    under a symbolic ``if`` on being non-empty, so the piece's K+1 nodes are traced once, however many
+    pieces the breakpoints make (tracing was a quarter of hg_halo's frame), and SIMD packets whose piece
+    is empty skip it (a segment starting beyond an HG peak leaves the peak's pieces empty). Otherwise
+    (derivative passes: Dr.Jit differentiates symbolic loops in reverse mode only by storing every
+    iteration) the pieces are unrolled and every lane evaluates each."""
+    n = len(edges) - 1
+    if not skip or n == 1:
+        parts = [piece(lo, hi, k == n - 1) for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:]))]
+    elif not LOOP_PIECES:
+        parts = [_maybe_empty(lambda lo, hi: piece(lo, hi, k == n - 1), lo, hi, nc, True)
+                 for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:]))]
+    else:
+        return _loop_pieces(piece, edges, nc)
+    return [sum(p[ch] for p in parts[1:]) + parts[0][ch] for ch in range(nc)]
+
+
+def _loop_pieces(piece, edges, nc):
+    """:func:`_sum_pieces`' symbolic loop: the piece's ends picked from ``edges`` by a select chain."""
+    F = type(edges[0])
+    n = len(edges) - 1
+    width = max(dr.width(e) for e in edges)
+
+    def pick(k, xs):
+        out = xs[0]
+        for j, x in enumerate(xs[1:], 1):
+            out = dr.select(k == j, x, out)
+        return out
+
+    def body(k, acc):
+        lo, hi = pick(k, edges[:-1]), pick(k, edges[1:])
+        part = _maybe_empty(lambda lo, hi: piece(lo, hi, k == n - 1), lo, hi, nc, True)
+        return k + 1, [a + b for a, b in zip(acc, part)]
+
+    state = (dr.zeros(dr.uint32_array_t(F), width), [dr.zeros(F, width) for _ in range(nc)])
+    return dr.while_loop(state, lambda k, acc: k < n, body, label="airlight residual pieces")[1]
 
 
 def _maybe_empty(piece, lo, hi, nc, skip):
@@ -619,18 +660,16 @@ def _residual_w(geo, sigma_t, H, angular_fn, K, w_lo, w_hi, bps, line, R_b, T_b,
     media) the residual's end value R_b is integrated exactly,
     int e^{H/w} dw = [e^{H/w}(w + H s(Hv))] (s(x) = e^x E1(x), ``s_b`` = s(H v_b)), and the Gauss
     rule only sees R - R_b, which vanishes where the step is. Every term is times ``ih``, applied
-    before T. ``skip``: the pieces run under a symbolic ``if`` on being non-empty."""
-    F = type(geo.h)
+    before T. ``skip``: as :func:`_residual_v`'s."""
     bw = [dr.select(b > 0, -1.0 / dr.maximum(b, V_MIN), NO_KINK_W) for b in bps]
     edges = [w_lo] + [dr.clip(b, w_lo, w_hi) for b in bw] + [w_hi]
-    out = [F(0.0) for _ in range(nc)]
-    n_pieces = len(edges) - 1
-    for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
-        R_end = R_b if i == n_pieces - 1 else None
-        piece = lambda lo, hi: _piece_w(geo, sigma_t, angular_fn, K, lo, hi, line, R_end, nc, ih)  # noqa: E731
-        part = _maybe_empty(piece, lo, hi, nc, skip and bool(bps))
-        for ch in range(nc):
-            out[ch] += part[ch]
+
+    def piece(lo, hi, last):
+        # the last piece's rule sees R - R_b (in the loop: R_b on the last piece, 0 before it)
+        R_end = (R_b if last else None) if isinstance(last, bool) else [dr.select(last, r, 0.0) for r in R_b]
+        return _piece_w(geo, sigma_t, angular_fn, K, lo, hi, line, R_end, nc, ih)
+
+    out = _sum_pieces(piece, edges, nc, skip)
     lo = edges[-2]
     Hc = dr.maximum(H, H_VACUUM)
     v_lo = -1.0 / dr.minimum(lo, -V_MIN)

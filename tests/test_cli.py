@@ -467,3 +467,21 @@ def test_agreement_rate_calibrated():
     noisy = truth + rng.normal(0, 0.05, truth.shape)
     assert metrics.agreement_rate(truth, noisy, se) > 0.999
     assert metrics.agreement_rate(truth + 0.5, noisy, se) < 0.001  # a 10-sigma bias
+
+
+def test_bench_errors_against_float64(tmp_path, capsys):
+    """``airlight bench`` on a checkable scene gives every deterministic configuration its error against
+    the float64 quadrature (CSV column ``rel_rmse_f64``; Monte Carlo rows leave it empty), gauss on
+    powers of 2, and airlight at its default degree below a 4-node gauss rule there."""
+    import csv
+    rc, _, _ = run_cli(capsys, "bench", "--quick", "--scenes", "hg_halo", "--no-targets", "--res", "16",
+                       "--max-spp", "4", "--out", tmp_path)
+    assert rc == 0
+    rows = list(csv.DictReader(open(tmp_path / "bench.csv")))
+    det = [r for r in rows if r["method"].startswith(("airlight", "raymarch"))]
+    assert det and all(float(r["rel_rmse_f64"]) >= 0 for r in det)
+    assert all(r["rel_rmse_f64"] == "" for r in rows if r["method"] in ("volpath", "equiangular"))
+    gauss = {int(r["param"]): float(r["rel_rmse_f64"]) for r in rows if r["method"] == "raymarch_gauss"}
+    assert sorted(gauss) == [4, 8, 16, 32, 64, 128, 256]
+    air6 = next(float(r["rel_rmse_f64"]) for r in rows if r["method"] == "airlight" and r["param"] == "6")
+    assert air6 < 1e-4 < gauss[4]

@@ -147,6 +147,8 @@ class Config:
     first_s: float = math.nan
     times: list = field(default_factory=list)
     err: float = math.nan
+    #: relative RMSE against the float64 quadrature on the check rays (scenes in CHECKABLE; NaN elsewhere)
+    err_f64: float = math.nan
     mc: bool = False
 
     @property
@@ -158,11 +160,11 @@ class Config:
         return max(0.0, self.first_s - self.time_s) if self.times else math.nan
 
 
-def _pow4(lo: int, hi: int) -> list[int]:
+def _powers(lo: int, hi: int, step: int = 4) -> list[int]:
     out, v = [], lo
     while v <= hi:
         out.append(v)
-        v *= 4
+        v *= step
     return out
 
 
@@ -255,7 +257,9 @@ def bench_scene(name: str, res, args) -> dict:
             cfgs.append(Config("airlight" if red else "airlight_unreduced", int(k), spec,
                                kernel=f"air{red}{k}"))
     for rule in ("midpoint", "gauss"):
-        for n in _pow4(4, args.max_steps):
+        # gauss on powers of 2: the deterministic rival is given a fine choice of node counts (the
+        # equal-error comparison takes its cheapest one at least as accurate as airlight)
+        for n in _powers(4, args.max_steps, 2 if rule == "gauss" else 4):
             cfgs.append(Config(f"raymarch_{rule}", n, {"type": "raymarch", "rule": rule, "steps": n},
                                kernel=f"rm{rule}{n}"))
     mc_list = []
@@ -277,18 +281,19 @@ def bench_scene(name: str, res, args) -> dict:
         c.err = rel_rmse(img, ref)
         return img
 
-    images = {}
+    images, deterministic = {}, []
     for c in cfgs:
         img = first_call(c)
+        deterministic.append((c, img))
         if c.method == "airlight" and c.param == (6 if 6 in args.degrees else args.degrees[0]):
             images["airlight"] = img
-        if c.method == "raymarch_gauss" and c.param == max(_pow4(4, args.max_steps)):
+        if c.method == "raymarch_gauss" and c.param == max(_powers(4, args.max_steps)):
             images[f"raymarch_gauss_{c.param}"] = img
     # Monte Carlo: powers of 4 of spp until the budget is spent
     for m, spec in mc_list:
         spent = 0.0
         last_t = None
-        for spp in _pow4(1, args.max_spp):
+        for spp in _powers(1, args.max_spp):
             if last_t is not None and spent + 4.2 * last_t > args.mc_budget:
                 log(f"  {m}: stop before {spp} spp (budget {args.mc_budget:.0f} s)")
                 break
@@ -321,8 +326,13 @@ def bench_scene(name: str, res, args) -> dict:
     check = None
     if scene_name(name) in CHECKABLE and args.check_rays > 0:
         others = {k: v for k, v in images.items() if v is not None}
+        # every deterministic configuration against the float64 quadrature too: the reference's own
+        # error (raymarch gauss shares its systematic part) floors what is measured against it
+        others.update({f"cfg{j}": img for j, (c, img) in enumerate(deterministic)})
         try:
             check = check_reference(batch, ref, others, args.check_rays)
+            for j, (c, _) in enumerate(deterministic):
+                c.err_f64 = check.pop(f"cfg{j}")["rel_rmse"]
         except Exception as e:  # a scene whose parameters are not where expected
             log(f"  reference check skipped: {type(e).__name__}: {e}")
     return {"scene": scene_name(name), "res": res, "configs": cfgs, "ref_s": ref_s, "check": check}
@@ -644,12 +654,13 @@ def write_csv(path: Path, results: list[dict]) -> None:
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["scene", "width", "height", "method", "param", "spp", "time_s", "first_s", "compile_s",
-                    "repeats", "rel_rmse", "reference"])
+                    "repeats", "rel_rmse", "reference", "rel_rmse_f64"])
         for r in results:
             for c in r["configs"]:
                 w.writerow([r["scene"], r["res"][0], r["res"][1], c.method, c.param, c.spp,
                             f"{c.time_s:.6g}", f"{c.first_s:.6g}", f"{c.compile_s:.6g}", len(c.times),
-                            f"{c.err:.6g}", f"raymarch_gauss_{r['ref_steps']}"])
+                            f"{c.err:.6g}", f"raymarch_gauss_{r['ref_steps']}",
+                            "" if math.isnan(c.err_f64) else f"{c.err_f64:.6g}"])
 
 
 def plot(path: Path, results: list[dict]) -> None:
@@ -729,6 +740,11 @@ def markdown(results: list[dict], targets: list[dict], args, runtime_s: float) -
         L.append(f"* **{r['scene']}** ({r['res'][0]}×{r['res'][1]}; reference {fmt_t(r['ref_s'])}): " + "; ".join(
             f"{m}: " + ", ".join(f"{c.param}→{c.err:.1e}" for c in r["configs"] if c.method == m)
             for m in curves(r)))
+        if any(not math.isnan(c.err_f64) for c in r["configs"]):
+            L.append(f"  against float64 `reference.inscatter` ({r['check']['rays']} pixel-centre rays): " + "; ".join(
+                f"{m}: " + ", ".join(f"{c.param}→{c.err_f64:.1e}" for c in r["configs"]
+                                     if c.method == m and not math.isnan(c.err_f64))
+                for m in curves(r) if any(c.method == m and not math.isnan(c.err_f64) for c in r["configs"])))
     checks = [r for r in results if r.get("check")]
     if checks:
         L += ["", "## Reference check against float64 `reference.inscatter`", "",
@@ -777,7 +793,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="smaller run: 64 px wide, degrees 2,6,16, ≤ 256 spp / steps, 2 repeats, 256² targets")
     p.add_argument("--degrees", type=_int_list, default=None, help="airlight degrees (default 2,4,6,8,12,16)")
     p.add_argument("--max-spp", type=int, default=None, help="largest MC spp (powers of 4 from 1; default 4096)")
-    p.add_argument("--max-steps", type=int, default=None, help="largest raymarch steps (powers of 4 from 4; default 1024)")
+    p.add_argument("--max-steps", type=int, default=None, help="largest raymarch steps (from 4: powers of 4 for midpoint, of 2 for gauss; default 1024)")
     p.add_argument("--mc-budget", type=float, default=None, metavar="S",
                    help="seconds per MC method per scene: stop raising spp beyond it (default 20)")
     p.add_argument("--ref-steps", type=int, default=2048,

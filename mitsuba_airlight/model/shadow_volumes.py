@@ -373,6 +373,23 @@ def convex_of(shape) -> list[ConvexShape] | None:
     tri = np.array(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)
     if len(tri) == 0 or len(tri) > MAX_TRIANGLES:
         return None
+    # the occluders are read again at every frame (params.update() may move them): a mesh whose
+    # vertices did not change keeps its pieces (8 boxes took 23 ms of numpy per frame)
+    key = (v.tobytes(), tri.tobytes())
+    hit = _MESH_PIECES.get(id(shape))
+    if hit is None or hit[0] is not shape or hit[1] != key:
+        if len(_MESH_PIECES) > 256:
+            _MESH_PIECES.clear()
+        hit = _MESH_PIECES[id(shape)] = (shape, key, _mesh_pieces(shape, name, v, tri))
+    return None if hit[2] is None else list(hit[2])
+
+
+#: :func:`convex_of` of the meshes seen: id -> (shape, its vertices and faces as bytes, the pieces)
+_MESH_PIECES = {}
+
+
+def _mesh_pieces(shape, name, v, tri):
+    """:func:`convex_of` of a mesh from its vertices and faces."""
     size = float(np.linalg.norm(v.max(0) - v.min(0)))
     if size == 0:
         return None

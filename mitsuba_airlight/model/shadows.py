@@ -227,9 +227,21 @@ def covering_balls(shapes, tubes: bool = False) -> list:
     out = []
     for s in shapes:
         m = mats.get(id(s))
-        tube = shadow_volumes.tube_of(s, m=m) if tubes and m is not None and s.class_name() == "Cylinder" else None
-        out.append((_balls_of(s, m), tube))
+        # read again at every frame: a shape whose transform did not change keeps its covers (the
+        # street's 32 poles and arms took 6 ms of numpy per frame)
+        key = (tubes, None if m is None else m.tobytes())
+        hit = _COVERS.get(id(s))
+        if hit is None or hit[0] is not s or hit[1] != key or s.is_mesh() or m is None:
+            tube = shadow_volumes.tube_of(s, m=m) if tubes and m is not None and s.class_name() == "Cylinder" else None
+            if len(_COVERS) > 1024:
+                _COVERS.clear()
+            hit = _COVERS[id(s)] = (s, key, (_balls_of(s, m), tube))
+        out.append(hit[2])
     return out
+
+
+#: :func:`covering_balls` of the analytic shapes seen: id -> (shape, (tubes, its matrix as bytes), result)
+_COVERS = {}
 
 
 def _balls_of(shape, m):

@@ -23,6 +23,8 @@ the difference to the full kernel:
   (unrolled, ``dual._maybe_empty`` without its symbolic ``if``);
 * ``pieces unrolled``: the same image, the residual pieces traced one by one, each under its ``if``
   (``dual.LOOP_PIECES`` false), not in one symbolic loop;
+* ``rule not skipped``: the same image, every bounded segment evaluating the fallback's Gauss rule
+  (not only SIMD packets with a lane where the closed form cancels);
 * ``ladder from the peak``: an HG peak's residual breakpoints at fixed multiples of the lobe width
   (``k eps``, graded from the peak rather than from the segment's end, as before issue 15's last
   session); a slightly different image (the same fit error bound, README degree table);
@@ -89,7 +91,7 @@ def main(argv=None) -> int:
         ("floor", {"type": "floor"}, None),
         ("full", {"type": "airlight"}, None),
         ("degree 0", {"type": "airlight", "degree": 0}, None),
-        ("no fallback", {"type": "airlight"}, [(dual, "_fallback", lambda closed, *r: tuple(closed))]),
+        ("no fallback", {"type": "airlight"}, [(dual, "_fallback", lambda closed, *r, **k: tuple(closed))]),
         ("no residuals", {"type": "airlight"},
          [(dual, "_residual_v", lambda geo, st, H, f, K, lo, hi, bps, line, nc, *rest: zeros(geo, nc)),
           (dual, "_residual_w", lambda geo, st, H, f, K, lo, hi, bps, line, R_b, T_b, s_b, nc, *rest:
@@ -107,6 +109,8 @@ def main(argv=None) -> int:
         ("pieces not skipped", {"type": "airlight"},
          [(dual, "_maybe_empty", lambda piece, lo, hi, nc, skip: piece(lo, hi)), (dual, "LOOP_PIECES", False)]),
         ("pieces unrolled", {"type": "airlight"}, [(dual, "LOOP_PIECES", False)]),
+        ("rule not skipped", {"type": "airlight"},
+         [(dual, "_fallback", lambda *a, branch=False, _f=dual._fallback: _f(*a))]),
         ("ladder from the peak", {"type": "airlight"}, [(dual, "_peak_breakpoints", _ladder_from_peak)]),
         # ... and each residual node's transmittance from the distance r(t) in double precision
         ("distance per node", {"type": "airlight"},

@@ -838,7 +838,7 @@ def _finalize(closed, geo, ends, medium: Medium, f: Angular, kinks_v) -> list:
     else:
         out = dr.if_stmt((tuple(closed), geo, ends, medium, kinks_v), dr.isfinite(t_b) & (length64 > 0),
                          lambda closed, geo, ends, medium, kinks_v: _fallback(closed, geo, ends, medium, f,
-                                                                              kinks_v),
+                                                                              kinks_v, branch=True),
                          lambda closed, *rest: closed)
     empty = ~(length64 > 0)
     res = []
@@ -848,11 +848,19 @@ def _finalize(closed, geo, ends, medium: Medium, f: Angular, kinks_v) -> list:
     return res
 
 
-def _fallback(closed, geo, ends, medium: Medium, f: Angular, kinks_v) -> tuple:
+def _fallback(closed, geo, ends, medium: Medium, f: Angular, kinks_v, branch: bool = False) -> tuple:
     """The closed form ``closed``, replaced by the Gauss rule in v on the lanes where it cancels
-    (:func:`_cancellation`, :func:`_gauss_rule_v`)."""
+    (:func:`_cancellation`, :func:`_gauss_rule_v`). ``branch`` (primal passes): the rule under a
+    symbolic ``if`` on those lanes, so SIMD packets where the closed form holds skip its nodes (a
+    spot's rule is composite at its beam edges: 18 evaluations of f)."""
     fb = _cancellation(geo, ends, medium)
-    acc = _gauss_rule_v(geo, fb, f, kinks_v, medium)
+    if branch:
+        F = type(geo.h)
+        acc = dr.if_stmt((geo, fb, medium, kinks_v), fb.use,
+                         lambda geo, fb, medium, kinks_v: tuple(_gauss_rule_v(geo, fb, f, kinks_v, medium)),
+                         lambda geo, fb, medium, kinks_v: tuple(F(0.0) for _ in medium.sigma_s))
+    else:
+        acc = _gauss_rule_v(geo, fb, f, kinks_v, medium)
     res = []
     for c, (a, o) in enumerate(zip(acc, closed)):
         st = medium.sigma_t[0 if medium.grey else c]

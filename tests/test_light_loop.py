@@ -141,3 +141,20 @@ def test_cone_test_of_balls_against_sampled_surfaces():
             continue
         else:                                             # kept: within the margin and sampling gap
             assert np.min(ang) <= cutoff + shadows.CONE_MARGIN + 0.05
+
+
+def test_stacking_leaves_each_lights_parameters_alone():
+    """``lanes.stacked`` widens copies: each light's own parameters (an emitter's intensity, a Color3f
+    of literals) keep their width, so the parameters made once per render serve the volume and the
+    surface loops alike (widened as ``x + zeros``, Dr.Jit 1.5 widened such an input in place), and the
+    stack holds each light's values in its own entry."""
+    from mitsuba_airlight.model.lanes import stacked
+    scene = mi.load_file(str(SCENES / "lighthouse.xml"), res_x=8, res_y=8, spp=1)
+    model = mi.load_dict({"type": "airlight"}).model(scene)
+    spots = [lm for lm in model.lights if lm.is_spot]
+    prms = [lm.light_params(mi.Color0f()) for lm in spots]
+    before = [np.array(q.I0).ravel() for q in prms]
+    out = np.array(stacked([q.I0 for q in prms]))
+    assert [dr.width(q.I0) for q in prms] == [1] * len(prms)
+    for j, b in enumerate(before):
+        assert np.array_equal(np.array(prms[j].I0).ravel(), b) and np.array_equal(out[:, j], b)

@@ -44,8 +44,10 @@ def stacked(values):
     if len(values) == 1:
         return type(values[0])(values[0])
     lane = dr.arange(mi.UInt32, len(values))
-    out = values[0] + dr.zeros(type(values[0]), len(values))
-    for j, x in enumerate(values[1:], 1):
+    # every entry by a select: widened as ``values[0] + zeros``, an emitter's intensity (a Color3f of
+    # literals) came back widened *in place* (Dr.Jit 1.5), corrupting a value that is reused
+    out = dr.zeros(type(values[0]), len(values))
+    for j, x in enumerate(values):
         out = dr.select(lane == j, x, out)
     return out
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 
+import drjit as dr
 import mitsuba as mi
 
 #: ``mi.traverse`` of each plugin during one render (:func:`one_render`): id -> (plugin, parameters);
@@ -41,3 +42,18 @@ def one_render():
         yield
     finally:
         _TRAVERSED = outer
+
+
+def per_render(owner, key, make):
+    """``make()`` once per ``owner`` and ``key`` inside :func:`one_render` (outside it, every call
+    makes it again). Only values made outside symbolic scopes are kept: a variable created inside a
+    symbolic loop or ``if`` may not be used outside it."""
+    if _TRAVERSED is None:
+        return make()
+    k = ("per_render", id(owner)) + tuple(key)
+    hit = _TRAVERSED.get(k)
+    if hit is None or hit[0] is not owner:
+        hit = (owner, make())
+        if not dr.flag(dr.JitFlag.SymbolicScope):
+            _TRAVERSED[k] = hit
+    return hit[1]

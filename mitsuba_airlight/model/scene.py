@@ -24,7 +24,7 @@ import numpy as np
 
 from mitsuba_airlight.core import angular
 from mitsuba_airlight.model.lanes import stacked
-from mitsuba_airlight.model.params import traverse
+from mitsuba_airlight.model.params import per_render, traverse
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
 from mitsuba_airlight.core.geometry import Geometry
@@ -245,7 +245,13 @@ class LightModel:
     def light_params(self, wavelengths, width: int = 1) -> "LightParams":
         """The light's current parameters for a batch of ``width`` rays (:class:`LightParams`): the
         intensity spectrum from Mitsuba's own ``sample_direction`` (on the axis), queried once (width
-        1, unmasked) and widened once (:func:`broadcast`)."""
+        1, unmasked) and widened once (:func:`broadcast`). Made once per render (the volume and the
+        surface light loops both stack every light: 16 emitter queries each on the street)."""
+        if dr.size_v(wavelengths) == 0:        # (rgb and mono: no per-lane wavelengths to tell apart)
+            return per_render(self, ("light_params", width), lambda: self._light_params(wavelengths, width))
+        return self._light_params(wavelengths, width)
+
+    def _light_params(self, wavelengths, width: int):
         p = self.position()
         if not self.is_spot:
             I = self.intensity_toward(p + mi.Vector3f(1, 0, 0), wavelengths, True, False)

@@ -303,7 +303,8 @@ class LightModel:
         point light. Opaque angles: every spot light traces the same kernel."""
         if not self.is_spot:
             return None, None
-        return spot_cones(self.spot_axis(), *self.spot_angles_opaque(), self.has_beam_edge)
+        cutoff, beam = self.spot_angles_opaque()
+        return spot_cones(self.spot_axis(), dr.cos(cutoff), dr.cos(beam), self.has_beam_edge)
 
     def geometry(self, o, d):
         """The core's closest-approach :class:`~mitsuba_airlight.core.geometry.Geometry` of the rays
@@ -385,14 +386,13 @@ class LightParams:
         beam edge, both None for a point light)."""
         if not self.is_spot:
             return None, None
-        cos_cut, cos_beam = self.cosines()
-        return Cone(self.axis, cos_cut), (Cone(self.axis, cos_beam) if beam_edge else None)
+        return spot_cones(self.axis, *self.cosines(), beam_edge)
 
 
-def spot_cones(axis, cutoff, beam, beam_edge: bool):
+def spot_cones(axis, cos_cutoff, cos_beam, beam_edge: bool):
     """A spot's cutoff :class:`~mitsuba_airlight.core.light.Cone` and its beam cone (None without a beam
-    edge) from its axis and half-angles (radians)."""
-    return Cone(axis, dr.cos(cutoff)), (Cone(axis, dr.cos(beam)) if beam_edge else None)
+    edge) from its axis and the cosines of its half-angles."""
+    return Cone(axis, cos_cutoff), (Cone(axis, cos_beam) if beam_edge else None)
 
 
 def stack_lights(lights, wavelengths, as_spots: bool = False) -> LightParams:

@@ -17,7 +17,7 @@ from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.lanes import loop_sum
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
                                           _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
-from mitsuba_airlight.model.params import one_render, traverse
+from mitsuba_airlight.model.params import Kept, one_render, traverse
 
 
 class AnalyticBase(mi.SamplingIntegrator):
@@ -67,16 +67,14 @@ class AnalyticBase(mi.SamplingIntegrator):
             now = self._occluders.rest_now()
             # each light's share, again only where the light or an occluder moved (the street's 16
             # lamps took 27 ms of host work per frame): keyed on the host geometry it is made of
+            # (the kept value holds the occluders: their id is not reused while it is kept)
             shapes = np.concatenate([np.ravel(a) for balls, _ in now for a in balls]).tobytes() if now else b""
-            seen = self.__dict__.setdefault("_for_light_cache", {})
-            if len(seen) > 4 * len(self._model.lights) + 16:
-                seen.clear()
-            self._light_occluders = {}
-            for lm, cone in zip(self._model.lights, self._model.host_cones()):
-                key = (id(self._occluders), _cone_key(cone), shapes)
-                if key not in seen:
-                    seen[key] = (self._occluders, self._occluders.for_light(*cone, rest_now=now))
-                self._light_occluders[id(lm)] = seen[key][1]
+            kept = self.__dict__.setdefault("_for_light_kept", Kept())
+            occ = self._occluders
+            self._light_occluders = {
+                id(lm): kept.get(lm, (id(occ), _cone_key(cone), shapes),
+                                 lambda cone=cone: (occ, occ.for_light(*cone, rest_now=now)))[1]
+                for lm, cone in zip(self._model.lights, self._model.host_cones())}
 
     def prepare_frame(self, scene):
         """A context for one frame traced without reading anything back to the host (``dr.freeze``

@@ -5,6 +5,9 @@ each light's and medium's current parameters wherever it needs them). Inside :fu
 (one ``render`` call, in which no parameter changes) :func:`traverse` reuses them; outside it, every
 call traverses again (``params.update()`` may have changed the values).
 
+Across renders, what the model derives on the host from a plugin's geometry (a mesh's convex pieces,
+a shape's covering balls) is kept while the values it was derived from are unchanged (:class:`Kept`).
+
 Imports Mitsuba only (the model's modules build on it).
 """
 from __future__ import annotations
@@ -14,8 +17,9 @@ import contextlib
 import drjit as dr
 import mitsuba as mi
 
-#: ``mi.traverse`` of each plugin during one render (:func:`one_render`): id -> (plugin, parameters);
-#: None outside a render, where every call traverses (``params.update()`` may have changed them)
+#: what one render (:func:`one_render`) keeps: ``mi.traverse`` of each plugin (id -> (plugin,
+#: parameters)) and :func:`per_render` values; None outside a render, where every call traverses
+#: again (``params.update()`` may have changed the values)
 _TRAVERSED = None
 
 
@@ -57,3 +61,22 @@ def per_render(owner, key, make):
         if not dr.flag(dr.JitFlag.SymbolicScope):
             _TRAVERSED[k] = hit
     return hit[1]
+
+
+class Kept:
+    """Values derived on the host from a plugin, one per plugin, kept while the key they were derived
+    from (e.g. its vertices or its transform, as bytes) is unchanged; the owner is held, so its id is
+    not reused while kept. At most ``limit`` owners (then all are dropped: scenes come and go)."""
+
+    def __init__(self, limit: int = 256):
+        self._kept = {}
+        self._limit = limit
+
+    def get(self, owner, key, make):
+        """``make()``, or the value kept for ``owner`` if it was made for an equal ``key``."""
+        hit = self._kept.get(id(owner))
+        if hit is None or hit[0] is not owner or hit[1] != key:
+            if len(self._kept) >= self._limit:
+                self._kept.clear()
+            hit = self._kept[id(owner)] = (owner, key, make())
+        return hit[2]

@@ -52,7 +52,7 @@ import mitsuba as mi
 import numpy as np
 
 from mitsuba_airlight.core.dual import _sort
-from mitsuba_airlight.model.params import traverse
+from mitsuba_airlight.model.params import Kept, traverse
 
 #: coplanarity and convexity tolerance, as a fraction of the shape's bounding-box diagonal: Mitsuba's
 #: meshes store float32 vertices (relative rounding 6e-8), and a face bent by more than 1e-5 of the
@@ -375,17 +375,12 @@ def convex_of(shape) -> list[ConvexShape] | None:
         return None
     # the occluders are read again at every frame (params.update() may move them): a mesh whose
     # vertices did not change keeps its pieces (8 boxes took 23 ms of numpy per frame)
-    key = (v.tobytes(), tri.tobytes())
-    hit = _MESH_PIECES.get(id(shape))
-    if hit is None or hit[0] is not shape or hit[1] != key:
-        if len(_MESH_PIECES) > 256:
-            _MESH_PIECES.clear()
-        hit = _MESH_PIECES[id(shape)] = (shape, key, _mesh_pieces(shape, name, v, tri))
-    return None if hit[2] is None else list(hit[2])
+    pieces = _MESH_PIECES.get(shape, (v.tobytes(), tri.tobytes()), lambda: _mesh_pieces(shape, name, v, tri))
+    return None if pieces is None else list(pieces)
 
 
-#: :func:`convex_of` of the meshes seen: id -> (shape, its vertices and faces as bytes, the pieces)
-_MESH_PIECES = {}
+#: :func:`convex_of` of the meshes seen, per mesh while its vertices and faces are unchanged
+_MESH_PIECES = Kept()
 
 
 def _mesh_pieces(shape, name, v, tri):

@@ -57,7 +57,7 @@ from mitsuba_airlight.core.geometry import Geometry
 from mitsuba_airlight.errors import SceneError
 from mitsuba_airlight.model import shadow_volumes
 from mitsuba_airlight.model.lanes import compacted, stacked
-from mitsuba_airlight.model.params import traverse
+from mitsuba_airlight.model.params import Kept, traverse
 
 #: the segment's end points are tested this fraction of the angle range inside the segment: a segment
 #: ending on a surface would otherwise test visibility from the surface itself
@@ -227,21 +227,18 @@ def covering_balls(shapes, tubes: bool = False) -> list:
     out = []
     for s in shapes:
         m = mats.get(id(s))
-        # read again at every frame: a shape whose transform did not change keeps its covers (the
-        # street's 32 poles and arms took 6 ms of numpy per frame)
-        key = (tubes, None if m is None else m.tobytes())
-        hit = _COVERS.get(id(s))
-        if hit is None or hit[0] is not s or hit[1] != key or s.is_mesh() or m is None:
+
+        def make(s=s, m=m):
             tube = shadow_volumes.tube_of(s, m=m) if tubes and m is not None and s.class_name() == "Cylinder" else None
-            if len(_COVERS) > 1024:
-                _COVERS.clear()
-            hit = _COVERS[id(s)] = (s, key, (_balls_of(s, m), tube))
-        out.append(hit[2])
+            return _balls_of(s, m), tube
+        # read again at every frame: an analytic shape whose transform did not change keeps its covers
+        # (the street's 32 poles and arms took 6 ms of numpy per frame)
+        out.append(make() if m is None else _COVERS.get(s, (tubes, m.tobytes()), make))
     return out
 
 
-#: :func:`covering_balls` of the analytic shapes seen: id -> (shape, (tubes, its matrix as bytes), result)
-_COVERS = {}
+#: :func:`covering_balls` of the analytic shapes seen, per shape while its transform is unchanged
+_COVERS = Kept(1024)
 
 
 def _balls_of(shape, m):

@@ -522,9 +522,13 @@ def _endpoint_terms(geo, hv: _Halves, st, ih, reduced: bool) -> _Ends:
     S_hf = S_h if reduced else dr.conj(e1_scaled(dr.conj(C(Hc, Hc)), right_half=True))
     S_n = _pick(hv.has_far, S_h, S_e)
     S_f = _pick(hv.has_near, S_hf, S_a)
+    # the halves meet at the closest point, where t + r = t_h + h (no distance formed; t_h > t_a >= 0
+    # there, so no cancellation): T_n and T_f are T_h, or the segment's own ends where a half is the
+    # whole segment
     T_a = _T(geo, st, hv.t_a)
-    T_n = _T(geo, st, hv.t_n)
-    T_f = _T(geo, st, hv.t_f)
+    T_h = dr.exp(-st * (geo.t_h + geo.h))
+    T_n = dr.select(hv.has_far, T_h, T_b)
+    T_f = dr.select(hv.has_near, T_h, T_a)
     je_f = _s1(Hc * hv.v_f)
     near, far = hv.has_near, hv.has_far
     dI0 = dr.select(near, T_n * (S_n.imag * ih) - T_a * (S_a.imag * ih), 0.0)

@@ -30,6 +30,8 @@ the difference to the full kernel:
   session); a slightly different image (the same fit error bound, README degree table);
 * ``distance per node``: the same image to float32 rounding, each residual node's transmittance
   from t + r(t) with r in double precision (``dual._T``) instead of t + r = t_h + h v (``dual._T_v``);
+* ``float gathers``: the same image, the light loops reading each light's parameters (and its
+  occluders' setup) with a gather per float32 value instead of packet gathers (``lanes.PACKED``);
 * ``no cone pre-test``: the same image, the light loop evaluating every spot's double-precision cone
   interval for every ray (``LightParams.may_reach`` always true).
 
@@ -77,7 +79,7 @@ def main(argv=None) -> int:
     ensure_variant("llvm_ad_rgb")
     from mitsuba_airlight.core import dual, special
     from mitsuba_airlight.integrators import common
-    from mitsuba_airlight.model import scene as scene_model
+    from mitsuba_airlight.model import lanes, scene as scene_model
 
     scene = mi.load_file(a.scene, res_x=a.res, res_y=a.res, spp=1)
 
@@ -115,6 +117,8 @@ def main(argv=None) -> int:
         # ... and each residual node's transmittance from the distance r(t) in double precision
         ("distance per node", {"type": "airlight"},
          [(dual, "_T_v", lambda geo, st, v: dual._T(geo, st, geo.point_v(v)[0]))]),
+        # ... and the light loops read each light's parameters with a gather per value, not packets
+        ("float gathers", {"type": "airlight"}, [(lanes, "PACKED", False)]),
         # ... and the light loop runs every spot's double-precision geometry for every ray
         ("no cone pre-test", {"type": "airlight"},
          [(scene_model.LightParams, "may_reach", lambda self, o, d, t_a, t_b: dr.full(mi.Bool, True, dr.width(o)))]),

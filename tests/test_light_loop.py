@@ -158,3 +158,27 @@ def test_stacking_leaves_each_lights_parameters_alone():
     assert [dr.width(q.I0) for q in prms] == [1] * len(prms)
     for j, b in enumerate(before):
         assert np.array_equal(np.array(prms[j].I0).ravel(), b) and np.array_equal(out[:, j], b)
+
+
+def test_packed_stacks_read_back_what_plain_gathers_read():
+    """``lanes.Packed`` (the light loops' packet gathers): for a tree of mixed leaves (Point3f, Color3f,
+    Float, a mask, a double-precision value, None, 7 float32 values per entry: two packets, one padded)
+    every lane reads the entry at its index, the same as a gather per value, from stacked arrays and
+    from per-entry width-1 values; with a gradient tracked nothing is packed."""
+    from mitsuba_airlight.model.lanes import Packed, gathered, stacked
+    n = 5
+    rng = np.random.default_rng(3)
+    entries = [[mi.Point3f(*rng.normal(size=3).tolist()), mi.Color3f(*rng.random(3).tolist()), mi.Float(rng.normal()),
+                mi.Bool(bool(j % 2)), mi.Float64(rng.normal()), None] for j in range(n)]
+    tree = [stacked([e[k] for e in entries]) if k < 5 else None for k in range(6)]
+    idx = mi.UInt32([4, 0, 3, 3, 1, 2, 0])
+    want = gathered(tree, idx)
+    for packed in (Packed(tree), Packed.of_entries(entries, tree)):
+        assert packed.flat is not None and packed.per == 2
+        got = packed.gather(idx)
+        assert got[5] is None and type(got[0]) is mi.Point3f and type(got[1]) is mi.Color3f
+        for a, b in zip(got[:5], want[:5]):
+            assert np.array_equal(np.array(a), np.array(b)), (a, b)
+    g = mi.Float(tree[2])
+    dr.enable_grad(g)
+    assert Packed([g]).flat is None

@@ -11,7 +11,7 @@ from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.scene import (SceneError, broadcast, light_spec, medium_coefficients,
                                           spectrum_channels, spectrum_from_channels, stack_lights)
 from mitsuba_airlight.integrators.common import AnalyticBase
-from mitsuba_airlight.model.lanes import compacted as _compacted, gathered, loop_sum
+from mitsuba_airlight.model.lanes import Packed, compacted as _compacted, loop_sum
 
 
 def _stacked(pieces, n):
@@ -227,8 +227,8 @@ class AirlightIntegrator(AnalyticBase):
         beam_edge = lights[0].has_beam_edge
         stack = stack_lights(lights, wavelengths)
         convex = occ.convex if occ is not None else []
-        setups = [c.setup(stack.p) for c in convex]
-        dr.eval(setups)
+        setups = Packed([c.setup(stack.p) for c in convex])
+        dr.eval(setups.flat)
 
         def light(i):
             prm = stack.gather(i)
@@ -249,7 +249,7 @@ class AirlightIntegrator(AnalyticBase):
                 reach &= self.light_bound(mm, prm, geo, o, med) >= self.light_cutoff
             lit = LitLight(spec, geo, [], spec.kinks(geo))
             if convex:
-                here = gathered(setups, i)
+                here = setups.gather(i)
                 ivs = [c.interval(s, o, d, t_in, t_out) for c, s in zip(convex, here)]
                 T = type(t_in)
                 pieces = list(zip(*shadows._gaps([T(lo) for lo, _ in ivs], [T(hi) for _, hi in ivs],

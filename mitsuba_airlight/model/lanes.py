@@ -4,6 +4,8 @@ May import: Mitsuba and Dr.Jit only.
 """
 from __future__ import annotations
 
+import importlib
+
 import drjit as dr
 import mitsuba as mi
 
@@ -35,6 +37,112 @@ def gathered(tree, idx):
         return type(tree)(gathered(x, idx) for x in tree)
     if dr.is_array_v(tree):
         return dr.gather(type(tree), tree, idx)
+    return tree
+
+
+#: floats per packet gather (``dr.gather`` of an ``Array4f`` from a flat buffer: one 16-byte load per
+#: lane, where a Float gather is one scalar load per lane and value)
+PACKET = 4
+#: pack stacked values for packet gathers (false: a gather per value, scripts/kernel_profile.py's
+#: ``float gathers`` variant)
+PACKED = True
+
+
+class Packed:
+    """Stacked values in one flat float32 buffer, entry-major, read back per lane with packet gathers
+    (:meth:`gather`).
+
+    The light loops read a light's parameters at a loop index that is the same in every lane, but a
+    gather cannot know it: each float32 value cost a gather of its own (8 scalar loads per SIMD packet).
+    Read as ``Array4f`` packets, 4 values take one vector load per lane. Measured: 20 values in a
+    16-iteration loop over 2^18 lanes, 23.4 ms as Float gathers, 11.3 ms as packets, 7.2 ms with the
+    values computed instead of read.
+
+    ``Packed(tree)``: ``tree`` as :func:`gathered`'s, every array ``n`` entries wide (evaluated here,
+    and the buffer formed by a gather from them: one more kernel). :meth:`of_entries`: one tree of
+    width-1 values per entry (a light's parameters), the buffer a select chain over them, evaluated
+    with whatever the caller evaluates next (no kernel of its own). Leaves that are not float32
+    (masks, indices, double-precision values) are gathered as before, and so is a tree that tracks a
+    gradient (the light loops are primal-only: no packet gather's adjoint is needed)."""
+
+    def __init__(self, tree, entries=None):
+        self.tree = tree
+        self.leaves = [x for x in _leaves(tree) if _packable(x)]
+        self.flat = None
+        if entries is None:
+            dr.eval(_leaves(tree))      # in one kernel (a gather from a lazy array evaluates it alone)
+        comps = [c for x in self.leaves for c in _components(x)]
+        if not comps or not PACKED or dr.grad_enabled(self.leaves):
+            return
+        F = type(comps[0])
+        self.per = -(-len(comps) // PACKET)          # packets per entry
+        self._A4 = getattr(importlib.import_module(F.__module__), "Array4f")
+        size = self.per * PACKET
+        if entries is None:
+            # slot k of entry e is comps[k][e]
+            n = max(dr.width(c) for c in comps)
+            j = dr.arange(dr.uint32_array_t(F), n * size)
+            entry, slot = j // size, j % size
+            flat = dr.zeros(F, n * size)
+            for k, c in enumerate(comps):
+                flat = dr.select(slot == k, dr.gather(F, c, entry), flat)
+        else:
+            j = dr.arange(dr.uint32_array_t(F), len(entries) * size)
+            flat = dr.zeros(F, len(entries) * size)
+            for e, one in enumerate(entries):
+                mine = [c for x in _leaves(one) if _packable(x) for c in _components(x)]
+                for k, c in enumerate(mine):
+                    flat = dr.select(j == e * size + k, c, flat)
+        self.flat = flat
+
+    @staticmethod
+    def of_entries(entries, stacked_tree):
+        """Packed from ``entries`` (per entry, a tree of width-1 values), ``stacked_tree`` the same
+        values stacked (what is gathered where nothing is packed)."""
+        return Packed(stacked_tree, entries)
+
+    def gather(self, idx):
+        """The tree read at ``idx`` (per lane)."""
+        if self.flat is None:
+            return gathered(self.tree, idx)
+        comps = []
+        for q in range(self.per):
+            v = dr.gather(self._A4, self.flat, idx * self.per + q)
+            comps += [v[j] for j in range(PACKET)]
+        read = {}
+        k = 0
+        for x in self.leaves:
+            m = len(_components(x))
+            read[id(x)] = _rebuilt(x, comps[k:k + m])
+            k += m
+        return _replaced(self.tree, read, idx)
+
+
+def _leaves(tree):
+    if isinstance(tree, (list, tuple)):
+        return [y for x in tree for y in _leaves(x)]
+    return [tree] if dr.is_array_v(tree) else []
+
+
+def _packable(x) -> bool:
+    """A float32 JIT array, or a static array of them (a Point3f, a Color3f)."""
+    return dr.is_jit_v(x) and dr.type_v(x) == dr.VarType.Float32 and dr.depth_v(x) <= 2 and \
+        not dr.is_complex_v(x) and not dr.is_matrix_v(x)
+
+
+def _components(x) -> list:
+    return [x] if dr.depth_v(x) == 1 else [x[j] for j in range(len(x))]
+
+
+def _rebuilt(x, comps):
+    return comps[0] if dr.depth_v(x) == 1 else type(x)(*comps)
+
+
+def _replaced(tree, read, idx):
+    if isinstance(tree, (list, tuple)):
+        return type(tree)(_replaced(x, read, idx) for x in tree)
+    if dr.is_array_v(tree):
+        return read[id(tree)] if id(tree) in read else dr.gather(type(tree), tree, idx)
     return tree
 
 

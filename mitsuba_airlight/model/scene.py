@@ -23,7 +23,7 @@ import mitsuba as mi
 import numpy as np
 
 from mitsuba_airlight.core import angular
-from mitsuba_airlight.model.lanes import stacked
+from mitsuba_airlight.model.lanes import Packed, stacked
 from mitsuba_airlight.model.params import per_render, traverse
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
@@ -349,9 +349,19 @@ class LightParams:
         return [x for x in (self.p, self.I0, self.axis, self.cutoff, self.beam) if x is not None]
 
     def gather(self, idx) -> "LightParams":
-        """The entries ``idx`` (per lane) of stacked parameters."""
-        g = lambda x: None if x is None else dr.gather(type(x), x, idx)  # noqa: E731
-        return LightParams(g(self.p), g(self.I0), g(self.axis), g(self.cutoff), g(self.beam))
+        """The entries ``idx`` (per lane) of stacked parameters, a spot's cosines with them (formed
+        on the stack, once per light: per lane, the light loop paid two ``cos`` per light and ray)."""
+        packed = self.__dict__.get("_packed")
+        if packed is not None:            # (stack_lights: packet gathers)
+            p, I0, axis, cutoff, beam, cosines = packed.gather(idx)
+        else:
+            g = lambda x: None if x is None else dr.gather(type(x), x, idx)  # noqa: E731
+            p, I0, axis, cutoff, beam = (g(x) for x in (self.p, self.I0, self.axis, self.cutoff, self.beam))
+            cosines = tuple(g(c) for c in self.cosines()) if self.is_spot else None
+        out = LightParams(p, I0, axis, cutoff, beam)
+        if self.is_spot:
+            out.__dict__["_cosines"] = cosines
+        return out
 
     def intensity(self, wl):
         """The radiant intensity toward the unit direction ``wl`` (light -> x): the spot's falloff in
@@ -408,7 +418,11 @@ def stack_lights(lights, wavelengths, as_spots: bool = False) -> LightParams:
     names = ("p", "I0", "axis", "cutoff", "beam")
     vals = {k: [getattr(q, k) for q in prms] for k in names}
     out = LightParams(*(None if vals[k][0] is None else stacked(vals[k]) for k in names))
-    dr.eval(out.fields())
+    tree = lambda q: [q.p, q.I0, q.axis, q.cutoff, q.beam, q.cosines() if q.is_spot else None]  # noqa: E731
+    packed = out.__dict__["_packed"] = Packed.of_entries([tree(q) for q in prms], tree(out))
+    # one kernel: the buffer where it is packed (the stacked fields, of another width, would be a
+    # kernel of their own; read through the buffer, they stay lazy), else the fields
+    dr.eval(packed.flat if packed.flat is not None else (out.fields(), out.cosines() if out.is_spot else ()))
     return out
 
 

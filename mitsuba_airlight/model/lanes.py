@@ -91,6 +91,8 @@ class Packed:
             flat = dr.zeros(F, len(entries) * size)
             for e, one in enumerate(entries):
                 mine = [c for x in _leaves(one) if _packable(x) for c in _components(x)]
+                if len(mine) != len(comps):     # (entries of another shape would read shifted values)
+                    raise ValueError(f"Packed: entry {e} has {len(mine)} float32 values, the stack {len(comps)}")
                 for k, c in enumerate(mine):
                     flat = dr.select(j == e * size + k, c, flat)
         self.flat = flat

@@ -352,12 +352,10 @@ class LightParams:
         """The entries ``idx`` (per lane) of stacked parameters, a spot's cosines with them (formed
         on the stack, once per light: per lane, the light loop paid two ``cos`` per light and ray)."""
         packed = self.__dict__.get("_packed")
-        if packed is not None:            # (stack_lights: packet gathers)
-            p, I0, axis, cutoff, beam, cosines = packed.gather(idx)
-        else:
-            g = lambda x: None if x is None else dr.gather(type(x), x, idx)  # noqa: E731
-            p, I0, axis, cutoff, beam = (g(x) for x in (self.p, self.I0, self.axis, self.cutoff, self.beam))
-            cosines = tuple(g(c) for c in self.cosines()) if self.is_spot else None
+        if packed is None:
+            raise ValueError("LightParams.gather: parameters not stacked by stack_lights")
+        # packet gathers (a gather per value where stack_lights could not pack them)
+        p, I0, axis, cutoff, beam, cosines = packed.gather(idx)
         out = LightParams(p, I0, axis, cutoff, beam)
         if self.is_spot:
             out.__dict__["_cosines"] = cosines

@@ -160,6 +160,10 @@ class Config:
         return max(0.0, self.first_s - self.time_s) if self.times else math.nan
 
 
+#: raymarch gauss node counts run over the powers of this from 4 (midpoint: of 4)
+GAUSS_STEP = 2
+
+
 def _powers(lo: int, hi: int, step: int = 4) -> list[int]:
     out, v = [], lo
     while v <= hi:
@@ -259,7 +263,7 @@ def bench_scene(name: str, res, args) -> dict:
     for rule in ("midpoint", "gauss"):
         # gauss on powers of 2: the deterministic rival is given a fine choice of node counts (the
         # equal-error comparison takes its cheapest one at least as accurate as airlight)
-        for n in _powers(4, args.max_steps, 2 if rule == "gauss" else 4):
+        for n in _powers(4, args.max_steps, GAUSS_STEP if rule == "gauss" else 4):
             cfgs.append(Config(f"raymarch_{rule}", n, {"type": "raymarch", "rule": rule, "steps": n},
                                kernel=f"rm{rule}{n}"))
     mc_list = []
@@ -287,7 +291,7 @@ def bench_scene(name: str, res, args) -> dict:
         deterministic.append((c, img))
         if c.method == "airlight" and c.param == (6 if 6 in args.degrees else args.degrees[0]):
             images["airlight"] = img
-        if c.method == "raymarch_gauss" and c.param == max(_powers(4, args.max_steps)):
+        if c.method == "raymarch_gauss" and c.param == max(_powers(4, args.max_steps, GAUSS_STEP)):
             images[f"raymarch_gauss_{c.param}"] = img
     # Monte Carlo: powers of 4 of spp until the budget is spent
     for m, spec in mc_list:

@@ -14,6 +14,11 @@ the difference to the full kernel:
 * ``no fallback``: without the short/aligned test and Gauss rule (``dual._fallback`` returns the closed
   form);
 * ``no residuals``: the residual fits removed (``dual._residual_v``, ``_residual_w`` return 0);
+* ``no Bessel weights``: the product rule's weights W_j(x) replaced by the plain Gauss weights (no
+  Bessel moments: what the weights cost);
+* ``Bessel by fractions``: the same image to float32 rounding, the ratio region of the weights' Bessel
+  moments by the continued fraction (:func:`angular._ratio_fraction`, a division per step) instead of
+  the division-free recurrence (:func:`angular._miller_unnormalized`);
 * ``no E1``: the endpoint terms (3 complex and 2 real E1 per channel) replaced by zeros;
 * ``no surface``: without the direct lighting of surfaces;
 * ``select, no if``: the same image, every lane evaluating the cancellation test, the rule and a
@@ -77,7 +82,7 @@ def main(argv=None) -> int:
     import mitsuba as mi
     from mitsuba_airlight.tools.render import ensure_variant
     ensure_variant("llvm_ad_rgb")
-    from mitsuba_airlight.core import dual, special
+    from mitsuba_airlight.core import angular, dual, special
     from mitsuba_airlight.integrators import common
     from mitsuba_airlight.model import lanes, scene as scene_model
 
@@ -98,6 +103,10 @@ def main(argv=None) -> int:
          [(dual, "_residual_v", lambda geo, st, H, f, K, lo, hi, bps, line, nc, *rest: zeros(geo, nc)),
           (dual, "_residual_w", lambda geo, st, H, f, K, lo, hi, bps, line, R_b, T_b, s_b, nc, *rest:
            zeros(geo, nc))]),
+        ("no Bessel weights", {"type": "airlight"},
+         [(angular, "product_weights", lambda x, K: [float(w) + 0.0 * x for w in angular.gauss_legendre(K + 1)[1]])]),
+        # ... and the ratio region of the Bessel moments by the continued fraction (a division per step)
+        ("Bessel by fractions", {"type": "airlight"}, [(angular, "MILLER_J_MAX_K", 0)]),
         ("no E1", {"type": "airlight"},
          [(dual, "_endpoint_terms", lambda geo, hv, st, ih, reduced: dual._Ends(*([0.0 * geo.h] * 6)))]),
         ("no surface", {"type": "airlight"}, [(common, "surface_direct", lambda *r, **k: mi.Spectrum(0.0))]),

@@ -396,6 +396,61 @@ def test_scaled_sph_bessel_vs_mpmath(K):
                 assert abs(gv - ref) <= 2e-6 * ref, (K, k, x, gv, ref)
 
 
+@pytest.mark.parametrize("K", range(1, angular.MILLER_J_MAX_K + 2))
+def test_ratio_region_division_free_vs_mpmath(K):
+    """The ratio region of the Bessel moments (x <= x_f(K), 300 points on [1e-2, x_f] and 0 ... 1e-3),
+    float32: each i~_k within 1e-6 relative of mpmath (measured 6.4e-7 at K <= 8 by the division-free
+    recurrence, 9.1e-7 at K = 9 by the continued fraction), the product weights W_j within 3e-7 of
+    sum |W_j| (measured 1.5e-7), their x-derivatives within 1e-6 of |d i~_k/dx| + i~_k (measured 3.7e-7),
+    the continued fraction no closer to mpmath than 1.5x the division-free
+    form's error where both are defined; finite values and x-derivatives beyond the region (x up to
+    1e6, where the recurrence's clamp keeps the discarded lanes from overflowing)."""
+    import drjit as dr
+    from drjit.llvm.ad import Float
+    xf = angular.bessel_switch(K)
+    xs = np.concatenate([[0.0, 1e-30, 1e-6, 1e-3], np.geomspace(1e-2, xf, 300)])
+    got = angular.scaled_sph_bessel_i(Float(xs), K)
+    got = np.array([np.asarray(g.numpy(), dtype=float) for g in got])
+    cf = angular._ratio_fraction(1.0 / dr.maximum(Float(xs), angular.X_MIN), K,
+                                 angular.scaled_sph_bessel_i(Float(xs), 0)[0])
+    cf = np.array([np.asarray(g.numpy(), dtype=float) for g in cf])
+    A = angular.product_matrix(K)
+    mp.mp.dps = 30
+    err = err_cf = err_w = 0.0
+    for i, x in enumerate(xs):
+        if x == 0:
+            assert abs(got[0, i] - 1.0) < 1e-7 and np.all(np.abs(got[1:, i]) < 1e-7)
+            continue
+        ref = np.array([float(mp.exp(-x) * mp.sqrt(mp.pi / (2 * x)) * mp.besseli(k + 0.5, x))
+                        for k in range(K + 1)])
+        m = ref > 1e-30
+        err = max(err, float(np.max(np.abs(got[m, i] - ref[m]) / ref[m])))
+        err_cf = max(err_cf, float(np.max(np.abs(cf[m, i] - ref[m]) / ref[m])))
+        W = A @ ref
+        err_w = max(err_w, float(np.max(np.abs(A @ got[:, i] - W)) / np.abs(W).sum()))
+    assert err <= 1e-6 and err_w <= 3e-7, (err, err_w)
+    assert err <= 1.5 * err_cf, (err, err_cf)
+    # d i~_k / dx by AD on a coarser grid, relative to |d i~_k / dx| + i~_k (the derivative crosses
+    # zero): within 1e-6 (measured 3.7e-7; the continued fraction's 5.5e-7). The normalization's
+    # derivative squares j_0: started from j_N = 1 it overflowed (errors ~1e2; _miller_start)
+    xd = np.geomspace(1e-2, xf, 40)
+    for k in range(K + 1):
+        x = Float(xd)
+        dr.enable_grad(x)
+        dr.backward(angular.scaled_sph_bessel_i(x, K)[k])      # lane i depends on x[i] alone
+        d = np.asarray(dr.grad(x).numpy(), dtype=float)
+        bk = lambda t: mp.exp(-t) * mp.sqrt(mp.pi / (2 * t)) * mp.besseli(k + 0.5, t)  # noqa: E731
+        ref = np.array([float(mp.diff(bk, mp.mpf(float(v)))) for v in f32(xd)])
+        scale = np.abs(ref) + np.array([float(bk(mp.mpf(float(v)))) for v in f32(xd)])
+        assert np.max(np.abs(d - ref) / scale) <= 1e-6, (k, np.max(np.abs(d - ref) / scale))
+    big = Float(np.geomspace(xf, 1e6, 50))
+    dr.enable_grad(big)
+    W = angular.product_weights(big, K)
+    dr.backward(sum(W[1:], W[0]))
+    vals = np.array([np.asarray(w.numpy()) for w in W] + [np.asarray(dr.grad(big).numpy())])
+    assert np.all(np.isfinite(vals))
+
+
 @pytest.mark.parametrize("g", [0.9, 0.99, 0.999, -0.99, -0.999])
 def test_hg_at_the_core_nodes_vs_mpmath(g):
     """angular.hg in float32 at the cosines the core forms (Geometry.point_v / point_w: 1 -/+ mu in

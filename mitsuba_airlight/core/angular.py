@@ -23,9 +23,17 @@ reduction through monomials and a division by :math:`1+v^2`, whose coefficients 
 
 Regions for :math:`\tilde\imath_k(x)`, :math:`k = 0..K` (float32, checked against mpmath in the tests):
 
-* ``ratio`` (:math:`x \le x_f(K) = \max(10, (K+2)^2/4)`): backward continued fraction for the ratios
-  :math:`i_k/i_{k-1}` started at :math:`k = K + 12..24` (Miller's algorithm without overflow), normalized by
-  :math:`\tilde\imath_0 = -\mathrm{expm1}(-2x)/(2x)`. Max rel. error 4e-7 for K ≤ 16.
+* ``ratio`` (:math:`x \le x_f(K) = \max(10, (K+2)^2/4)`): Miller's backward recurrence started at
+  :math:`k = K + 12..24` (:func:`miller_extra`), normalized by :math:`\tilde\imath_0 =
+  -\mathrm{expm1}(-2x)/(2x)`. For K ≤ 8 (:data:`MILLER_J_MAX_K`) it runs unnormalized in
+  :math:`j_k = i_k/x^k`, one fma of non-negative terms per step and a single division
+  (:func:`_miller_unnormalized`); for larger K, whose unnormalized values would overflow float32, as
+  the continued fraction for :math:`i_k/i_{k-1}`, a division per step (:func:`_ratio_fraction`). The
+  same ratios in exact arithmetic. Max rel. error in float32 (300 points on [1e-2, 40] and 0 … 1e-3,
+  against mpmath): 6.5e-7 for K ≤ 8 (the continued fraction there: 8.9e-7), 9.1e-7 at K = 9; the
+  weights :math:`W_j` to 1.3e-7 of :math:`\sum_j |W_j|`; the AD derivatives in x to 3.7e-7 of
+  :math:`|d\tilde\imath_k/dx| + \tilde\imath_k` (the continued fraction's: 5.5e-7)
+  (``tests/test_dual.py::test_ratio_region_division_free_vs_mpmath``).
 * ``forward`` (:math:`x > x_f(K)`): upward recurrence :math:`i_{k+1} = i_{k-1} - (2k+1)/x\, i_k`, stable
   there because the second solution is exponentially small. Max rel. error 1e-6 for K ≤ 16.
 """
@@ -86,11 +94,71 @@ def scaled_sph_bessel_i(x, K: int):
     for k in range(8, -1, -1):
         series = dr.fma(series, -y, 1.0 / math.factorial(k + 1))
     i0 = dr.select(y < 0.5, series, (1.0 - e2) / y)
-    out = [i0]
     if K == 0:
-        return out
-    # ratio region (backward CF for i_k / i_{k-1})
+        return [i0]
     inv_x = 1.0 / xs
+    back = _miller_unnormalized(xs, K, i0) if K <= MILLER_J_MAX_K else _ratio_fraction(inv_x, K, i0)
+    # forward region: i~_1 = (1 + e^{-2x})/(2x) - i~_0/x, then upward
+    fwd = [i0, (1.0 + e2) * 0.5 * inv_x - i0 * inv_x]
+    for k in range(1, K):
+        fwd.append(fwd[k - 1] - (2 * k + 1) * inv_x * fwd[k])
+    use_fwd = xs > bessel_switch(K)
+    return [dr.select(use_fwd, fwd[k], back[k]) for k in range(K + 1)]
+
+
+#: the ratio region's Miller recurrence runs division-free in j_k = i_k / x^k up to this degree: from
+#: j_N = 1 the unnormalized j_0 grows by at most 2.6e31 over x <= x_f(K) at K = 8 (N = 20; at x -> 0
+#: by 41!! = 1.3e25), and by 2.7e41 at K = 9, beyond float32 (3.4e38): larger K take the ratio form
+MILLER_J_MAX_K = 8
+#: the largest unnormalized j_0 (at x = x_f, where it grows most): the derivative of the
+#: normalization i~_0 / j_0 squares j_0, so it must stay below ~1e19 in float32 (from j_N = 1 the
+#: derivative overflowed: d i~_k / dx off by up to 1e2 relative); j_0 then lies in [5e8, 1e15] at K = 8
+MILLER_J0_MAX = 1e15
+
+
+@functools.lru_cache(maxsize=None)
+def _miller_start(K: int) -> float:
+    """j_N that makes the unnormalized j_0 at x = x_f(K) equal :data:`MILLER_J0_MAX` (float64 run of
+    the recurrence: j_0 grows with x, since every step adds x^2 j_{k+1} >= 0)."""
+    x2 = bessel_switch(K) ** 2
+    j_up, j = 0.0, 1.0
+    for k in range(K + miller_extra(K), 0, -1):
+        j_up, j = j, x2 * j_up + (2 * k + 1) * j
+    return MILLER_J0_MAX / j
+
+
+def _miller_unnormalized(xs, K: int, i0):
+    r"""The ``ratio`` region's :math:`\tilde\imath_k`, k = 0..K, by Miller's backward recurrence
+    in :math:`j_k = i_k / x^k`: :math:`j_{k-1} = x^2 j_{k+1} + (2k+1) j_k` from :math:`j_{N+1} = 0`
+    and :math:`j_N` of :func:`_miller_start` (:math:`N = K +` :func:`miller_extra`), normalized by
+    :math:`\tilde\imath_0`. The same ratios as :func:`_ratio_fraction`'s continued fraction (the
+    same truncation), but every step is one fma of non-negative terms and the whole recurrence has
+    a single division (the continued fraction takes one per step, 18 at K = 6: hg_halo's kernels
+    took 18.8 ms with it, 16.9 ms with this; ``scripts/kernel_profile.py``, variant ``Bessel by
+    fractions``). ``xs`` is clamped to the region: larger x belongs to the forward region and would
+    overflow the unnormalized values (and the derivative of the discarded lanes)."""
+    xc = dr.minimum(xs, bessel_switch(K))
+    x2 = xc * xc
+    F = type(xs)
+    j_up, j = F(0.0), F(_miller_start(K))
+    js = [None] * (K + 1)
+    for k in range(K + miller_extra(K), 0, -1):
+        j_up, j = j, dr.fma(x2, j_up, (2 * k + 1) * j)
+        if k - 1 <= K:
+            js[k - 1] = j
+    # i~_k = i~_0 x^k j_k / j_0: scaled first (c j_k <= i~_0 <= 1), then times x^k (<= 25^8)
+    c = i0 / js[0]
+    out, xk = [i0], xc
+    for k in range(1, K + 1):
+        out.append((c * js[k]) * xk)
+        xk = xk * xc
+    return out
+
+
+def _ratio_fraction(inv_x, K: int, i0):
+    """The ``ratio`` region's i~_k by the backward continued fraction for i_k / i_{k-1} (a division
+    per step; used where :func:`_miller_unnormalized` would overflow, K > :data:`MILLER_J_MAX_K`)."""
+    F = type(inv_x)
     rho = F(0.0)
     ratios = [None] * (K + 1)
     for k in range(K + miller_extra(K), 0, -1):
@@ -100,12 +168,7 @@ def scaled_sph_bessel_i(x, K: int):
     back = [i0]
     for k in range(1, K + 1):
         back.append(back[-1] * ratios[k])
-    # forward region: i~_1 = (1 + e^{-2x})/(2x) - i~_0/x, then upward
-    fwd = [i0, (1.0 + e2) * 0.5 * inv_x - i0 * inv_x]
-    for k in range(1, K):
-        fwd.append(fwd[k - 1] - (2 * k + 1) * inv_x * fwd[k])
-    use_fwd = xs > bessel_switch(K)
-    return [dr.select(use_fwd, fwd[k], back[k]) for k in range(K + 1)]
+    return back
 
 
 def product_weights(x, K: int):

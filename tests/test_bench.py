@@ -69,6 +69,9 @@ def test_bench_tiny_end_to_end(tmp_path: Path, capsys):
     assert max(air) < 1e-3  # isotropic point light: exact, vs a 64-node Gauss reference
     md = (out / "bench.md").read_text()
     assert "Frame-time targets" in md and "point_fog: airlight / floor" in md
+    # the frozen frames, measured in a process of their own: both integrators' frames recorded
+    row = next(line for line in md.splitlines() if "point_fog: frozen frames, airlight / floor" in line)
+    assert "both frozen" in row and "not measured" not in row, row
     assert "reference.inscatter" in md
     assert "outputs:" in capsys.readouterr().out
 

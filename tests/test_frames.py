@@ -53,6 +53,22 @@ def test_replayed_frames_equal_rendered_frames(name):
     fresh("replayed_frames_equal_rendered_frames", name)
 
 
+def test_floor_frames_freeze():
+    """The floor integrator's frames are recorded and replayed too (the bench compares frozen frames
+    of airlight with frozen frames of the floor)."""
+    fresh("floor_frames_freeze")
+
+
+def floor_frames_freeze():
+    scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=32, res_y=32, spp=1)
+    floor = mi.load_dict({"type": "floor"})
+    frames = FrozenFrames(scene, floor)
+    imgs = [np.array(frames(seed)) for seed in range(3)]
+    assert frames.frozen and frames.recordings <= 2
+    for seed, img in enumerate(imgs):
+        assert _close(img, _plain(scene, floor, seed))
+
+
 def replayed_frames_equal_rendered_frames(name):
     scene = mi.load_file(str(SCENES / f"{name}.xml"), res_x=32, res_y=32, spp=1)
     integ = mi.load_dict({"type": "airlight"})

@@ -55,6 +55,13 @@ class FloorIntegrator(mi.SamplingIntegrator):
             if not (v == v and abs(v) != float("inf")):
                 raise SceneError(f"floor: parameter '{k}' must be finite, got {v}")
 
+    def prepare_frame(self, scene):
+        """The frame reads nothing back to the host and depends on nothing beyond the scene's Dr.Jit
+        values: :class:`~mitsuba_airlight.tools.frames.FrozenFrames` records it once (key ``()``),
+        so frozen frames of ``airlight`` are compared with frozen frames of the floor."""
+        import contextlib
+        return contextlib.nullcontext(())
+
     def sample(self, scene, sampler, ray, medium=None, active=True):
         si = scene.ray_intersect(mi.Ray3f(ray), mi.Bool(active))
         L = mi.Spectrum(dr.select(si.is_valid(), self.hit, self.miss))

@@ -20,6 +20,10 @@ Method (issue 7)
   ``--check-rays`` (100) pixel-centre rays; the agreement is reported in ``bench.md``.
 * **Frame-time targets** (512×512, 1 spp, ``mi.render``, kernels cached): each integrator's frame time
   is the median of interleaved rounds, divided by the ``floor`` integrator's measured in the same rounds.
+  The same frames frozen (:class:`~mitsuba_airlight.tools.frames.FrozenFrames`: ``dr.freeze`` replays
+  the recorded kernel launches, no Python tracing), ``airlight``'s against the floor's, both frozen,
+  are measured in a process of their own per scene (a recording fails while other scenes are alive,
+  and Dr.Jit 1.5 once aborted a process recording after many scenes had been loaded).
 
 Outputs in ``--out`` (default ``out/bench``): ``bench.csv``, ``bench.png``, ``bench.md`` (and with
 ``--scaling``: ``scaling.csv``, ``scaling.png``).
@@ -401,10 +405,11 @@ def fmt_t(t) -> str:
 # ---------------------------------------------------------------------------------------------
 # frame-time targets
 # ---------------------------------------------------------------------------------------------
-def frame_times(scene, integrators: dict, rounds: int, seed: int = 0) -> dict:
-    """name -> {median_s, first_s, launches} for ``mi.render(scene, integrator, spp=1)``, interleaved
-    rounds; ``launches``: the kernels one frame launches (Dr.Jit's kernel history, after the first
-    call: compiled kernels are cached)."""
+def frame_times(scene, integrators: dict, rounds: int, seed: int = 0, count_launches: bool = True) -> dict:
+    """name -> {median_s, first_s, launches} for ``mi.render(scene, integrator, spp=1)`` (or a
+    :class:`FrozenFrames`' frame), interleaved rounds; ``launches``: the kernels one frame launches
+    (Dr.Jit's kernel history, after the first call: compiled kernels are cached; None with
+    ``count_launches=False``: a frozen replay does not report to the history)."""
     import drjit as dr
     import mitsuba as mi
     from mitsuba_airlight.tools.frames import FrozenFrames
@@ -428,7 +433,7 @@ def frame_times(scene, integrators: dict, rounds: int, seed: int = 0) -> dict:
         frame(integ)
         first[k] = time.perf_counter() - t
     for k, integ in integrators.items():
-        launches[k] = kernel_launches(lambda: frame(integ))
+        launches[k] = kernel_launches(lambda: frame(integ)) if count_launches else None
     for r in range(rounds):
         for k, integ in integrators.items():
             t = time.perf_counter()
@@ -436,6 +441,42 @@ def frame_times(scene, integrators: dict, rounds: int, seed: int = 0) -> dict:
             times[k].append(time.perf_counter() - t)
     return {k: {"median_s": float(np.median(times[k])), "first_s": first[k], "times": times[k],
                 "launches": launches[k]} for k in integrators}
+
+
+def frozen_frame_times(name_or_path: str, res: int, rounds: int, variant: str, timeout_s: float = 600) -> dict:
+    """Frame times of ``floor`` and ``airlight`` rendered through :class:`FrozenFrames`, measured by
+    :func:`_frozen_child` in a fresh process (see the module docstring): ``{"floor": s, "airlight": s,
+    "frozen": bool, "why": str | None}``, or ``{"error": message}`` if the child failed."""
+    import json
+    import subprocess
+
+    code = ("import sys, json; from mitsuba_airlight.tools.bench import _frozen_child; "
+            f"print('FROZEN ' + json.dumps(_frozen_child({str(name_or_path)!r}, {int(res)}, {int(rounds)}, "
+            f"{variant!r})))")
+    try:
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return {"error": f"no result within {timeout_s:.0f} s"}
+    for line in p.stdout.splitlines():
+        if line.startswith("FROZEN "):
+            return json.loads(line[len("FROZEN "):])
+    tail = (p.stderr or p.stdout).strip().splitlines()[-1:] or [f"exit status {p.returncode}"]
+    return {"error": tail[0]}
+
+
+def _frozen_child(name_or_path: str, res: int, rounds: int, variant: str) -> dict:
+    """:func:`frozen_frame_times`' measurement, in the child process."""
+    import mitsuba as mi
+    from mitsuba_airlight.tools.frames import FrozenFrames
+    from mitsuba_airlight.tools.render import ensure_variant
+
+    ensure_variant(variant)
+    scene = _load(name_or_path, (res, res))
+    frames = {k: FrozenFrames(scene, mi.load_dict({"type": k})) for k in ("floor", "airlight")}
+    ft = frame_times(scene, frames, rounds, count_launches=False)
+    why = [f"{k}: {f.unfrozen_because or 'renders plainly'}" for k, f in frames.items() if not f.frozen]
+    return {"floor": ft["floor"]["median_s"], "airlight": ft["airlight"]["median_s"],
+            "frozen": not why, "why": "; ".join(why) or None}
 
 
 def kernel_launches(fn) -> int:
@@ -472,6 +513,23 @@ def choose_cutoff(scene_path, args) -> tuple[float, list]:
         if e <= args.cutoff_tol:
             best = cut
     return best, tried
+
+
+def _frozen_row(name: str, target: float, R: int, rounds: int) -> dict:
+    """The targets table's row of a scene's frozen frames (:func:`frozen_frame_times`)."""
+    import mitsuba as mi
+
+    log(f"[targets] {name} {R}x{R}, frozen frames (own process)")
+    fz = frozen_frame_times(name, R, rounds, mi.variant())
+    what = f"{name}: frozen frames, airlight / floor"
+    if "error" in fz:
+        return {"what": what, "target": f"≤ {target:g}×", "measured": "—", "met": False,
+                "note": f"not measured: {fz['error']}"}
+    ratio = fz["airlight"] / fz["floor"]
+    how = "both frozen" if fz["frozen"] else f"not all frozen ({fz['why']})"
+    return {"what": what, "target": f"≤ {target:g}×", "measured": f"{ratio:.2f}×", "met": ratio <= target,
+            "note": (f"`FrozenFrames` ({how}): floor {fmt_t(fz['floor'])}, airlight {fmt_t(fz['airlight'])}; "
+                     f"no Python tracing per frame")}
 
 
 def run_targets(args, results: dict) -> list[dict]:
@@ -516,6 +574,9 @@ def run_targets(args, results: dict) -> list[dict]:
                               f"airlight {fmt_t(ft['airlight']['median_s'])} ({ft['airlight']['launches']} "
                               f"launches per frame; first call "
                               f"{fmt_t(ft['airlight']['first_s'])}){extra}" + (f"; {note}" if note else ""))})
+        if args.frozen:
+            del scene, integs, ft
+            rows.append(_frozen_row(name, target, R, rounds))
     if not args.target_scenes or "hg_halo" in args.target_scenes:
         log(f"[targets] hg_halo reduced vs unreduced {R}x{R}")
         scene = _load("hg_halo", (R, R))
@@ -810,6 +871,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-targets", dest="targets", action="store_false", help="skip the frame-time targets")
     p.add_argument("--target-res", type=int, default=None, help="frame-time target resolution (default 512)")
     p.add_argument("--target-rounds", type=int, default=None, help="interleaved rounds for frame times (default 7)")
+    p.add_argument("--no-frozen", dest="frozen", action="store_false",
+                   help="skip the frozen-frame rows of the targets (FrozenFrames, a process per scene)")
     p.add_argument("--target-scenes", default=None,
                    help="restrict the frame-time targets to these scenes (comma-separated)")
     p.add_argument("--light-cutoff", type=float, default=None,

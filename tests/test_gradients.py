@@ -519,3 +519,40 @@ def test_reverse_pass_medium_coefficients_not_reduced_per_use():
     keys = [KEYS[k] for k in ("sigma_t", "albedo")]
     jit, reductions, grads = _backward_kernels(scene, params, keys, RES * RES)
     assert not reductions, f"{len(reductions)} reductions over the ray width in dr.backward"
+
+
+def test_grey_sigma_t_differentiated_integrates_once(monkeypatch):
+    """A grey σ_t differentiated per channel (its channels equal in value) takes the grey closed form
+    once plus a first-order term per channel (``dual._linearized``): every parameter's gradient in
+    reverse mode and the σ_t tangent in forward mode equal those of the per-channel path (the
+    channels integrated one by one) to 2e-5, with fewer operations in the kernels of dr.backward
+    (hg_halo at 16x16: 21k against 33k, the film's adjoint included). The per-channel path is what the model takes once the channels
+    differ, so it is forced here by reporting them unequal."""
+    from mitsuba_airlight.model import scene as scene_model
+    scene = _halo()
+    params = mi.traverse(scene)
+    keys = [KEYS[k] for k in ("sigma_t", "albedo", "g", "intensity", "position")]
+    assert len(set(np.ravel(params[KEYS["sigma_t"]]))) == 1
+
+    def run():
+        jit, _, grads = _backward_kernels(scene, params, keys, RES * RES)
+        st = params[KEYS["sigma_t"]]
+        dr.enable_grad(st)
+        params.update()
+        dr.set_grad(st, mi.Color3f(0.0, 1.0, 0.0))
+        img = mi.render(scene, params, spp=1)
+        dr.forward_to(img)
+        tangent = np.asarray(dr.grad(img), dtype=float)
+        dr.disable_grad(st)
+        params.update()
+        return sum(jit), [np.ravel(np.asarray(g, dtype=float)) for g in grads], tangent
+
+    ops_once, grads_once, tan_once = run()
+    monkeypatch.setattr(scene_model.MediumModel, "grey_valued", lambda self: False)
+    ops_each, grads_each, tan_each = run()
+    for k, a, b in zip(keys, grads_once, grads_each):
+        assert np.all(np.isfinite(a)) and np.abs(a - b).max() <= 2e-5 * np.abs(b).max(), (k, a, b)
+    assert np.abs(grads_once[0]).min() > 0          # every channel's σ_t gradient is there
+    assert np.abs(tan_once - tan_each).max() <= 2e-5 * np.abs(tan_each).max()
+    assert np.abs(tan_once[..., 1]).max() > 0 and np.abs(tan_once[..., 0]).max() == 0
+    assert ops_once * 1.3 < ops_each, (ops_once, ops_each)

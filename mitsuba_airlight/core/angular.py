@@ -172,15 +172,28 @@ def _ratio_fraction(inv_x, K: int, i0):
 
 
 def product_weights(x, K: int):
-    r"""Weights :math:`W_j(x)`, j = 0..K, of the exponential product rule (see module docstring)."""
+    r"""Weights :math:`W_j(x)`, j = 0..K, of the exponential product rule (see module docstring).
+
+    The nodes are symmetric, :math:`\tau_{K-j} = -\tau_j`, so :math:`A_{K-j,k} = (-1)^k A_{j,k}`:
+    each pair of weights is the sum and the difference of the even-k and the odd-k parts (and the
+    middle node of an even K has no odd part): about half the multiplications of the full product."""
     ik = scaled_sph_bessel_i(x, K)
     A = product_matrix(K)
-    W = []
-    for j in range(K + 1):
-        acc = ik[0] * float(A[j, 0])
-        for k in range(1, K + 1):
-            acc = dr.fma(ik[k], float(A[j, k]), acc)
-        W.append(acc)
+
+    def part(j, ks):
+        acc = None
+        for k in ks:
+            acc = ik[k] * float(A[j, k]) if acc is None else dr.fma(ik[k], float(A[j, k]), acc)
+        return acc
+
+    W = [None] * (K + 1)
+    for j in range(K // 2 + 1):
+        even = part(j, range(0, K + 1, 2))
+        if j == K - j:                       # tau = 0: P_k(0) = 0 for odd k
+            W[j] = even
+            continue
+        odd = part(j, range(1, K + 1, 2))
+        W[j], W[K - j] = even + odd, even - odd
     return W
 
 

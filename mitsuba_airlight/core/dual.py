@@ -87,7 +87,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import List, NamedTuple, Sequence
+from typing import List, NamedTuple, Optional, Sequence
 
 import drjit as dr
 
@@ -151,9 +151,14 @@ NO_KINK_W = -2.0
 
 @dataclass
 class Medium:
-    """Per-channel medium coefficients as lists of Float (``sigma_t`` of length 1 when grey)."""
+    """Per-channel medium coefficients as lists of Float (``sigma_t`` of length 1 when grey).
+
+    ``sigma_t_ad``: in a derivative pass that differentiates sigma_t per channel while its channels
+    are equal in value (a grey medium being optimized), those per-channel values; ``sigma_t`` then
+    holds the grey value, detached, and :func:`radiance` integrates once (:func:`_linearized`)."""
     sigma_t: List
     sigma_s: List
+    sigma_t_ad: Optional[List] = None
 
     @property
     def grey(self) -> bool:
@@ -221,6 +226,8 @@ def radiance(medium: Medium, light: LitLight) -> list:
     Per interval: 3 complex E1 (4 with ``plan.reduced=False``) and 2 real E1 per extinction channel,
     or, with ``plan.exact`` (f constant), 2 complex E1 (1 where t_b = inf). The ends of an interval may
     be of the ray's Float type or in double precision (a spot's lit interval: see :func:`_ends`)."""
+    if medium.sigma_t_ad is not None:
+        return _linearized(medium, light)
     if light.spec.tint is not None:
         return _tinted(medium, light)
     out = None
@@ -228,6 +235,27 @@ def radiance(medium: Medium, light: LitLight) -> list:
         seg = _segment(medium, light, t_a, t_b)
         out = seg if out is None else [a + b for a, b in zip(out, seg)]
     return out
+
+
+def _linearized(medium: Medium, light: LitLight) -> list:
+    """:func:`radiance` of a grey-valued sigma_t differentiated per channel (``medium.sigma_t_ad``):
+    the grey medium's radiance L (one set of E1 and residual nodes, at the detached grey value s),
+    plus per channel c the term (dL_c/ds) (sigma_t,c - detach(sigma_t,c)), zero in value and exact
+    in the first derivative. dL_c/ds (sigma_s held) is the tangent of one more grey evaluation,
+    forward mode from a leaf of its own, with every other parameter's tracking suspended: its
+    primal is the same as L's, and the other parameters' derivatives flow through L. The
+    per-channel path instead integrates once per channel, and its adjoint once more."""
+    base = replace(medium, sigma_t_ad=None)
+    out = radiance(base, light)
+    s = type(base.sigma_t[0])(dr.detach(base.sigma_t[0]))
+    dr.enable_grad(s)
+    with dr.suspend_grad():
+        with dr.resume_grad(s):
+            L = radiance(replace(base, sigma_t=[s]), light)
+    dr.set_grad(s, 1.0)
+    # (no dependence where the caller suspended derivatives: a light that reaches no ray)
+    dL = dr.forward_to(L, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
+    return [o + dr.detach(g) * (st - dr.detach(st)) for o, g, st in zip(out, dL, medium.sigma_t_ad)]
 
 
 def _tinted(medium: Medium, light: LitLight) -> list:

@@ -152,9 +152,13 @@ class AirlightIntegrator(AnalyticBase):
         # widened once (the direct call returns the width-1 parameters): in reverse mode each use of a
         # width-1 value is a reduction kernel of its own (~90 per pass on hg_halo; spot scenes aborted)
         sigma_s, sigma_t = broadcast(sigma_s, dr.width(o)), broadcast(sigma_t, dr.width(o))
-        grey = mm.grey()
         st = spectrum_channels(sigma_t)
-        med = dual.Medium([st[0]] if grey else st, spectrum_channels(sigma_s))
+        if mm.grey():
+            med = dual.Medium([st[0]], spectrum_channels(sigma_s))
+        elif len(st) > 1 and mm.grey_valued():     # a grey σ_t differentiated per channel
+            med = dual.Medium([dr.detach(st[0])], spectrum_channels(sigma_s), sigma_t_ad=st)
+        else:
+            med = dual.Medium(st, spectrum_channels(sigma_s))
         if self._single_point(mm):
             lm = mm.lights[0]
             return dr.select(active, self.light_radiance(mm, lm, o, d, [(t_a, t_b)], wavelengths,
@@ -276,7 +280,8 @@ class AirlightIntegrator(AnalyticBase):
         # a light that lights no ray is traced on stand-in lanes (lane 0, outside its reach):
         # without derivatives, which could be non-finite there even with a zero adjoint
         with dr.suspend_grad(when=n_lit == 0):
-            sub = dual.Medium([gather(x) for x in med.sigma_t], [gather(x) for x in med.sigma_s])
+            sub = dual.Medium([gather(x) for x in med.sigma_t], [gather(x) for x in med.sigma_s],
+                              None if med.sigma_t_ad is None else [gather(x) for x in med.sigma_t_ad])
             t0, t1 = (dr.gather(type(t), t, idx) for t in (t_in, t_out))
             L = mi.Spectrum(self.light_radiance(mm, lm, gather(o), gather(d), [(t0, t1)], wl, mi.Bool(True), sub))
         dr.scatter_reduce(dr.ReduceOp.Add, total, L if n_lit else dr.detach(L), ray, keep)

@@ -136,6 +136,13 @@ class MediumModel:
         v = _values(st)
         return bool(np.all(v == v[0]))
 
+    @_host_value
+    def grey_valued(self) -> bool:
+        """σ_t equal in every channel, differentiated or not (:meth:`grey` and not differentiated
+        per channel; a differentiated grey σ_t integrates once too: ``dual.Medium.sigma_t_ad``)."""
+        v = _values(self.params()["sigma_t.value.value"])
+        return bool(np.all(v == v[0]))
+
     def validate(self) -> None:
         if _HELD is not None:       # validated when the frame's host values were read
             return

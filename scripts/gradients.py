@@ -15,6 +15,10 @@ that round's primal, so load from other jobs on the machine moves both sides of 
 * ``reverse[sigma_t]``: the same with only sigma_t differentiated;
 * ``forward``: ``dr.forward_to`` of the image for a tangent on sigma_t (all channels): the gradient
   image d image / d sigma_t;
+* with ``--each``: ``reverse`` with one parameter differentiated at a time;
+* with ``--per-channel``: ``reverse[sigma_t]`` and ``reverse`` once more with a grey sigma_t
+  integrated per channel (what the model does once the channels differ; by default a grey sigma_t
+  integrates once, ``dual._linearized``), in the same rounds;
 
 and the peak memory of each phase (Dr.Jit's allocator watermark, and the process's peak RSS).
 Writes ``DIR/d_image_d_sigma_t.png`` (the forward-mode gradient image, channel sum, diverging
@@ -61,6 +65,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--params", default=",".join(SUFFIXES), help="comma list (default: all)")
     ap.add_argument("--force", action="store_true")
+    ap.add_argument("--each", action="store_true", help="also one reverse phase per parameter")
+    ap.add_argument("--per-channel", action="store_true",
+                    help="also reverse phases with a grey sigma_t integrated per channel")
     args = ap.parse_args(argv)
 
     import drjit as dr
@@ -187,6 +194,25 @@ def main(argv=None) -> int:
     phase("reverse_all", "reverse (all)", run_all)
     run_st = reverse([st_key])
     phase("reverse_sigma_t", "reverse (sigma_t)", run_st)
+    if args.each:
+        for n, k in keys.items():
+            if k != st_key:
+                phase(f"reverse_{n}", f"reverse ({n})", reverse([k]))
+    if args.per_channel:
+        from mitsuba_airlight.model.scene import MediumModel
+
+        def per_channel(run):
+            def pc():
+                orig = MediumModel.grey_valued
+                MediumModel.grey_valued = lambda self: False
+                try:
+                    run()
+                finally:
+                    MediumModel.grey_valued = orig
+            pc.backward_s = run.backward_s
+            return pc
+        phase("reverse_all_per_channel", "reverse (all), sigma_t per channel", per_channel(reverse(list(keys.values()))))
+        phase("reverse_sigma_t_per_channel", "reverse (sigma_t), per channel", per_channel(reverse([st_key])))
     # all but the light position (a point light's width-1 position, read by Mitsuba's emitter
     # code too): reported apart
     no_pos = [k for n, k in keys.items() if not n.startswith("position") and not k.endswith(".position")]
@@ -249,7 +275,10 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|---|")
     rows = (("primal", "primal render"), ("reverse_all", "reverse, all parameters"),
             ("reverse_no_position", "reverse, all but the light position"),
-            ("reverse_sigma_t", "reverse, sigma_t only"), ("forward_sigma_t", "forward, sigma_t"))
+            ("reverse_sigma_t", "reverse, sigma_t only"), ("forward_sigma_t", "forward, sigma_t"),
+            ("reverse_all_per_channel", "reverse, all parameters, a grey sigma_t per channel"),
+            ("reverse_sigma_t_per_channel", "reverse, sigma_t only, per channel"))
+    rows += tuple((k, phases[k][0]) for k in phases if k.startswith("reverse_") and k not in dict(rows))
     for k, label in [(k, label) for k, label in rows if k in res]:
         r = res[k]
         ratio = r.get("ratio_to_primal", 1.0)

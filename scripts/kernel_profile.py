@@ -37,6 +37,8 @@ the difference to the full kernel:
   from t + r(t) with r in double precision (``dual._T``) instead of t + r = t_h + h v (``dual._T_v``);
 * ``float gathers``: the same image, the light loops reading each light's parameters (and its
   occluders' setup) with a gather per float32 value instead of packet gathers (``lanes.PACKED``);
+* ``ends traced``: the same image, a scene without shapes tracing its segments' end t as a value
+  (``common.FOLD_UNBOUNDED`` false) instead of the literal inf the trace folds;
 * ``no cone pre-test``: the same image, the light loop evaluating every spot's double-precision cone
   interval for every ray (``LightParams.may_reach`` always true).
 
@@ -129,6 +131,8 @@ def main(argv=None) -> int:
         # ... and the light loops read each light's parameters with a gather per value, not packets
         ("float gathers", {"type": "airlight"}, [(lanes, "PACKED", False)]),
         # ... and the light loop runs every spot's double-precision geometry for every ray
+        # ... and a scene without shapes traces its segments' ends as values, not the literal inf
+        ("ends traced", {"type": "airlight"}, [(common, "FOLD_UNBOUNDED", False)]),
         ("no cone pre-test", {"type": "airlight"},
          [(scene_model.LightParams, "may_reach", lambda self, o, d, t_a, t_b: dr.full(mi.Bool, True, dr.width(o)))]),
     ]

@@ -172,3 +172,31 @@ def test_hg_with_g_zero_takes_the_exact_isotropic_path(g):
             imgs.append(np.asarray(mi.render(scene, spp=1, seed=0)))
         assert np.all(np.isfinite(imgs[0])) and imgs[1].max() > 0
         assert np.array_equal(imgs[0], imgs[1])
+
+
+@pytest.mark.parametrize("name", ["camera_in_fog", "hg_0.7"])
+def test_scene_without_shapes_folds_the_bounded_ends(name, monkeypatch):
+    """A scene without shapes: every camera segment is unbounded, and ``sample`` passes t = inf as a
+    literal, so the trace folds what only bounded segments need (their end terms, the cancellation
+    test and its rule). The same image to 2e-6 as with t traced as a value, and fewer operations in
+    the frame's kernel."""
+    from mitsuba_airlight.integrators import common
+    scene = load(name, {"type": "airlight"})
+
+    def frame():
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        try:
+            dr.kernel_history()
+            img = np.asarray(mi.render(scene, spp=1, seed=0))
+            ops = max(k.get("operation_count", 0) for k in dr.kernel_history()
+                      if k.get("type") == dr.KernelType.JIT)
+        finally:
+            dr.set_flag(dr.JitFlag.KernelHistory, False)
+        return img, ops
+
+    folded, ops_folded = frame()
+    monkeypatch.setattr(common, "FOLD_UNBOUNDED", False)
+    traced, ops_traced = frame()
+    assert np.all(np.isfinite(folded)) and folded.max() > 0
+    assert np.abs(folded - traced).max() <= 2e-6 * traced.max()
+    assert ops_folded < 0.8 * ops_traced, (ops_folded, ops_traced)

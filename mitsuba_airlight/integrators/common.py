@@ -19,6 +19,10 @@ from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, med
                                           _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
 from mitsuba_airlight.model.params import Kept, one_render, traverse
 
+#: a scene without shapes passes its segments' end t = inf as a literal (see ``sample``), so that the
+#: trace folds what only bounded segments need (``scripts/kernel_profile.py``, variant ``ends traced``)
+FOLD_UNBOUNDED = True
+
 
 class AnalyticBase(mi.SamplingIntegrator):
     def __init__(self, props):
@@ -331,9 +335,12 @@ class AnalyticBase(mi.SamplingIntegrator):
         surface_si = dr.zeros(mi.SurfaceInteraction3f)
         surface_medium = dr.zeros(mi.MediumPtr)
         at_surface = mi.Bool(False)
+        # a scene without shapes: every segment runs to infinity, a literal the trace folds (the
+        # bounded segments' end terms, cancellation test and fallback rule are not traced at all)
+        unbounded = FOLD_UNBOUNDED and not scene.shapes()
         for _ in range(n_iter):
             si = scene.ray_intersect(ray, active)
-            t_end = dr.select(si.is_valid(), si.t, dr.inf)
+            t_end = dr.full(mi.Float, dr.inf, dr.width(ray.o)) if unbounded else dr.select(si.is_valid(), si.t, dr.inf)
             # -- segment in each medium: [0, t_end) of the current ray, in the medium it starts in
             self._add_segment_radiance(model, ray, t_end, medium, active, T_cam, L, sampler)
             # -- camera transmittance: T_cam *= e^{-sigma_t t_end} (0 past a segment to infinity)
@@ -375,6 +382,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         medium[transition] = si.target_medium(ray.d)
         ray[passthrough] = si.spawn_ray(ray.d)
         return passthrough
+
 
 
 def _cone_key(cone) -> tuple:

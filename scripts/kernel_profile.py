@@ -30,6 +30,9 @@ the difference to the full kernel:
   (``dual.LOOP_PIECES`` false), not in one symbolic loop;
 * ``rule not skipped``: the same image, every bounded segment evaluating the fallback's Gauss rule
   (not only SIMD packets with a lane where the closed form cancels);
+* ``rule pieces unrolled``: the same image to float32 rounding, the fallback rule's pieces (a spot's
+  3, between its beam edges) traced one by one, every lane evaluating each, instead of one symbolic
+  loop that skips empty pieces;
 * ``ladder from the peak``: an HG peak's residual breakpoints at fixed multiples of the lobe width
   (``k eps``, graded from the peak rather than from the segment's end, as before issue 15's last
   session); a slightly different image (the same fit error bound, README degree table);
@@ -124,6 +127,8 @@ def main(argv=None) -> int:
         ("pieces unrolled", {"type": "airlight"}, [(dual, "LOOP_PIECES", False)]),
         ("rule not skipped", {"type": "airlight"},
          [(dual, "_fallback", lambda *a, branch=False, _f=dual._fallback: _f(*a))]),
+        ("rule pieces unrolled", {"type": "airlight"},
+         [(dual, "_gauss_rule_v", lambda *a, loop=False, _f=dual._gauss_rule_v: _f(*a))]),
         ("ladder from the peak", {"type": "airlight"}, [(dual, "_peak_breakpoints", _ladder_from_peak)]),
         # ... and each residual node's transmittance from the distance r(t) in double precision
         ("distance per node", {"type": "airlight"},

@@ -811,14 +811,16 @@ def _cancellation(geo, ends, medium: Medium) -> _Fallback:
     return _Fallback(use, dr.select(use, dv, 0.0), v_a, F(t_a) + r_a)
 
 
-def _gauss_rule_v(geo, fb: _Fallback, f: Angular, kinks_v, medium: Medium) -> list:
+def _gauss_rule_v(geo, fb: _Fallback, f: Angular, kinks_v, medium: Medium, loop: bool = False) -> list:
     r"""The fallback rule: Gauss–Legendre (:data:`FALLBACK_NODES`) in v itself of
     :math:`(2/h) \int_{v_a}^{v_b} e^{-H(v - v_a)} f(v)/(1+v^2)\,dv` (times T(t_a), applied by
     :func:`_finalize`), composite at the kinks of f inside (v_a, v_b): a 6-point rule across a kink of
     the spot falloff was 1.6e-3 off. Piece edges in x = v - v_a are clipped to [0, DV], so a lane
     without interior kinks has zero-width pieces (adding exactly 0). The exponent is sigma_t h x,
-    relative to T(t_a): full float32 precision however short the segment, however far from the origin."""
-    F, h = type(geo.h), geo.h
+    relative to T(t_a): full float32 precision however short the segment, however far from the origin.
+    ``loop`` (primal passes): the pieces in one symbolic loop, each under an ``if`` on being
+    non-empty (:func:`_sum_pieces`: a spot's 3 pieces traced once, and the empty ones skipped)."""
+    F = type(geo.h)
     v_a, DV = fb.v_a, fb.DV
     edges = [F(0.0)]
     if kinks_v:
@@ -828,27 +830,33 @@ def _gauss_rule_v(geo, fb: _Fallback, f: Angular, kinks_v, medium: Medium) -> li
             xs.append(dr.select(xb > 0.0, dr.minimum(xb, DV), 0.0))
         edges += _sort(xs)
     edges.append(DV)
+    return _sum_pieces(lambda lo, hi, last: _rule_piece_v(geo, v_a, f, medium, lo, hi), edges,
+                       len(medium.sigma_s), loop)
+
+
+def _rule_piece_v(geo, v_a, f: Angular, medium: Medium, lo, hi) -> list:
+    """One piece [lo, hi] (in x = v - v_a) of :func:`_gauss_rule_v`: :data:`FALLBACK_NODES` nodes."""
+    F, h = type(geo.h), geo.h
     tau, wts = angular.gauss_legendre(FALLBACK_NODES)
     acc = [F(0.0) for _ in medium.sigma_s]
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        width = hi - lo
-        for tj, wj in zip(tau, wts):
-            x = dr.fma(0.5 * (1.0 + float(tj)), width, lo)     # v - v_a at the node
-            v = dr.clip(v_a + x, V_MIN, V_MAX)
-            iv = 1.0 / v
-            den = v + iv
-            s_ = (v - iv) / den                                  # u/sqrt(1+u^2) = (v^2-1)/(v^2+1)
-            c_ = 2.0 / den                                       # 1/sqrt(1+u^2) = 2v/(1+v^2)
-            wl = s_ * geo.d - c_ * geo.n                         # direction light -> x(t)
-            x_at = geo.o + geo.d * (geo.t_h + 0.5 * h * (v - iv))  # u = (v - 1/v)/2
-            # mu = -s_; 1 - mu = 2v^2/(1+v^2) = c_ v, 1 + mu = 2/(1+v^2) = c_/v (as Geometry.point_v)
-            fv = f(wl, angular.Cosine(-s_, c_ * v, c_ * iv), x_at)
-            # dt/r^2 = (2/h) dv/(1+v^2), 1/(1+v^2) = c_/(2v); half-width width/2
-            weight = float(wj) * (width / h) * (0.5 * c_ * iv)
-            hx = h * x                                           # (t + r) - (t_a + r_a)
-            for c in range(len(acc)):
-                st = medium.sigma_t[0 if medium.grey else c]
-                acc[c] = dr.fma(weight * fv[c], dr.exp(-st * hx), acc[c])
+    width = hi - lo
+    for tj, wj in zip(tau, wts):
+        x = dr.fma(0.5 * (1.0 + float(tj)), width, lo)     # v - v_a at the node
+        v = dr.clip(v_a + x, V_MIN, V_MAX)
+        iv = 1.0 / v
+        den = v + iv
+        s_ = (v - iv) / den                                  # u/sqrt(1+u^2) = (v^2-1)/(v^2+1)
+        c_ = 2.0 / den                                       # 1/sqrt(1+u^2) = 2v/(1+v^2)
+        wl = s_ * geo.d - c_ * geo.n                         # direction light -> x(t)
+        x_at = geo.o + geo.d * (geo.t_h + 0.5 * h * (v - iv))  # u = (v - 1/v)/2
+        # mu = -s_; 1 - mu = 2v^2/(1+v^2) = c_ v, 1 + mu = 2/(1+v^2) = c_/v (as Geometry.point_v)
+        fv = f(wl, angular.Cosine(-s_, c_ * v, c_ * iv), x_at)
+        # dt/r^2 = (2/h) dv/(1+v^2), 1/(1+v^2) = c_/(2v); half-width width/2
+        weight = float(wj) * (width / h) * (0.5 * c_ * iv)
+        hx = h * x                                           # (t + r) - (t_a + r_a)
+        for c in range(len(acc)):
+            st = medium.sigma_t[0 if medium.grey else c]
+            acc[c] = dr.fma(weight * fv[c], dr.exp(-st * hx), acc[c])
     return acc
 
 
@@ -889,7 +897,8 @@ def _fallback(closed, geo, ends, medium: Medium, f: Angular, kinks_v, branch: bo
     if branch:
         F = type(geo.h)
         acc = dr.if_stmt((geo, fb, medium, kinks_v), fb.use,
-                         lambda geo, fb, medium, kinks_v: tuple(_gauss_rule_v(geo, fb, f, kinks_v, medium)),
+                         lambda geo, fb, medium, kinks_v: tuple(_gauss_rule_v(geo, fb, f, kinks_v, medium,
+                                                                              loop=True)),
                          lambda geo, fb, medium, kinks_v: tuple(F(0.0) for _ in medium.sigma_s))
     else:
         acc = _gauss_rule_v(geo, fb, f, kinks_v, medium)

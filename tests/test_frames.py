@@ -53,6 +53,24 @@ def test_replayed_frames_equal_rendered_frames(name):
     fresh("replayed_frames_equal_rendered_frames", name)
 
 
+@pytest.mark.parametrize("name", ["point_fog", "shafts_window"])
+def test_frames_of_the_scenes_own_integrator(name):
+    """``FrozenFrames(scene)`` with the integrator the scene file names (the README's example): the
+    scene holds that integrator, and dr.freeze traverses a Python plugin's attributes, so an
+    integrator holding its scene recursed without end; the frames are recorded and equal
+    ``mi.render``."""
+    fresh("frames_of_the_scenes_own_integrator", name)
+
+
+def frames_of_the_scenes_own_integrator(name):
+    scene = mi.load_file(str(SCENES / f"{name}.xml"), res_x=32, res_y=32, spp=1)
+    frames = FrozenFrames(scene)
+    imgs = [np.array(frames(seed)) for seed in range(3)]
+    assert frames.frozen and frames.unfrozen_because is None and frames.recordings <= 2
+    for seed, img in enumerate(imgs):
+        assert _close(img, np.array(mi.render(scene, spp=1, seed=seed)))
+
+
 def test_floor_frames_freeze():
     """The floor integrator's frames are recorded and replayed too (the bench compares frozen frames
     of airlight with frozen frames of the floor)."""

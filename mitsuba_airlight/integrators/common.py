@@ -44,7 +44,6 @@ class AnalyticBase(mi.SamplingIntegrator):
             raise SceneError(f"{self.class_name_short()}: parameter 'shadow_refine' must lie in [0, 30], "
                              f"got {self.shadow_refine}")
         self._model = None
-        self._model_scene = None
         self._occluders = None
 
     @classmethod
@@ -53,9 +52,11 @@ class AnalyticBase(mi.SamplingIntegrator):
 
     # -- scene model (validated once per scene; parameters are re-read at every render) --
     def model(self, scene) -> SceneModel:
-        if self._model is None or self._model_scene is not scene:
+        # (the model's scene, not an attribute of this integrator: the scene holds the integrator
+        # when it is the scene's own, and dr.freeze, tools.frames, traverses a plugin's attributes,
+        # which recursed scene -> integrator -> scene without end)
+        if self._model is None or self._model.scene is not scene:
             self._model = SceneModel(scene, unsupported=self.unsupported)
-            self._model_scene = scene
             if self.shadows:
                 # built here, before any trace: building the occluders' scene inside the first
                 # sample() trace changed that trace, so the second render compiled its kernels again

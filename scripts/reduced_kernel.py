@@ -17,7 +17,8 @@ the arithmetic: with the inputs read from memory the ratio was 1.02x):
   2 complex E1, 1 unbounded).
 
 Medians of interleaved rounds after a warm-up (compilation) call; the machine is shared, so compare
-the ratios, not the times.
+the ratios, not the times. Each stage's kernel size (operations, Dr.Jit's kernel history) is printed
+too: the original's extra E1 is not merged with the shared point's by value numbering.
 
     .venv/bin/python scripts/reduced_kernel.py [--rays 1048576] [--rounds 9]
 """
@@ -69,11 +70,17 @@ def main(argv=None) -> int:
         dr.eval(total)
         dr.sync_thread()
 
-    first = {}
+    first, ops = {}, {}
     for stage in STAGES:
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        dr.kernel_history()
         t = time.perf_counter()
         run(stage)
         first[stage] = time.perf_counter() - t
+        # the operations of the stage's kernel (after Dr.Jit's value numbering merged repeats)
+        ops[stage] = max((k.get("operation_count") or 0) for k in dr.kernel_history()
+                         if k.get("type") == dr.KernelType.JIT)
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
     times = {s: [] for s in STAGES}
     for _ in range(args.rounds):
         for stage in STAGES:
@@ -86,7 +93,7 @@ def main(argv=None) -> int:
           f"kernel - rays)")
     for s in STAGES:
         extra = "" if s == "rays" else f", own {own[s] * 1e3:6.1f} ms"
-        print(f"  {s:24s} {med[s] * 1e3:6.1f} ms{extra} (first call {first[s]:.2f} s)")
+        print(f"  {s:24s} {med[s] * 1e3:6.1f} ms{extra} (first call {first[s]:.2f} s, {ops[s]} operations)")
 
     def ratio(a, b):
         return f"{med[a] / med[b]:.2f}x kernel, {own[a] / own[b]:.2f}x own time"

@@ -135,9 +135,9 @@ def main(argv=None) -> int:
          [(dual, "_T_v", lambda geo, st, v: dual._T(geo, st, geo.point_v(v)[0]))]),
         # ... and the light loops read each light's parameters with a gather per value, not packets
         ("float gathers", {"type": "airlight"}, [(lanes, "PACKED", False)]),
-        # ... and the light loop runs every spot's double-precision geometry for every ray
         # ... and a scene without shapes traces its segments' ends as values, not the literal inf
         ("ends traced", {"type": "airlight"}, [(common, "FOLD_UNBOUNDED", False)]),
+        # ... and the light loop runs every spot's double-precision geometry for every ray
         ("no cone pre-test", {"type": "airlight"},
          [(scene_model.LightParams, "may_reach", lambda self, o, d, t_a, t_b: dr.full(mi.Bool, True, dr.width(o)))]),
     ]

@@ -152,13 +152,13 @@ class AirlightIntegrator(AnalyticBase):
         # widened once (the direct call returns the width-1 parameters): in reverse mode each use of a
         # width-1 value is a reduction kernel of its own (~90 per pass on hg_halo; spot scenes aborted)
         sigma_s, sigma_t = broadcast(sigma_s, dr.width(o)), broadcast(sigma_t, dr.width(o))
-        st = spectrum_channels(sigma_t)
+        st, ss = spectrum_channels(sigma_t), spectrum_channels(sigma_s)
         if mm.grey():
-            med = dual.Medium([st[0]], spectrum_channels(sigma_s))
+            med = dual.Medium([st[0]], ss)
         elif len(st) > 1 and mm.grey_valued():     # a grey σ_t differentiated per channel
-            med = dual.Medium([dr.detach(st[0])], spectrum_channels(sigma_s), sigma_t_ad=st)
+            med = dual.Medium([dr.detach(st[0])], ss, sigma_t_ad=st)
         else:
-            med = dual.Medium(st, spectrum_channels(sigma_s))
+            med = dual.Medium(st, ss)
         if self._single_point(mm):
             lm = mm.lights[0]
             return dr.select(active, self.light_radiance(mm, lm, o, d, [(t_a, t_b)], wavelengths,

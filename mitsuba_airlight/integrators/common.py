@@ -385,7 +385,6 @@ class AnalyticBase(mi.SamplingIntegrator):
         return passthrough
 
 
-
 def _cone_key(cone) -> tuple:
     """A light's host cone (position, axis, cutoff; None for a point light's) as a hashable key."""
     p, axis, cutoff = cone

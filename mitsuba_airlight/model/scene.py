@@ -130,11 +130,9 @@ class MediumModel:
     def grey(self) -> bool:
         """σ_t equal in every channel (and not differentiated per channel): Ei terms once."""
         p = self.params()
-        st = p["sigma_t.value.value"]
-        if dr.grad_enabled(st):
+        if dr.grad_enabled(p["sigma_t.value.value"]):
             return False
-        v = _values(st)
-        return bool(np.all(v == v[0]))
+        return self.grey_valued()
 
     @_host_value
     def grey_valued(self) -> bool:

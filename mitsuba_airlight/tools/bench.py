@@ -450,7 +450,7 @@ def frozen_frame_times(name_or_path: str, res: int, rounds: int, variant: str, t
     import json
     import subprocess
 
-    code = ("import sys, json; from mitsuba_airlight.tools.bench import _frozen_child; "
+    code = ("import json; from mitsuba_airlight.tools.bench import _frozen_child; "
             f"print('FROZEN ' + json.dumps(_frozen_child({str(name_or_path)!r}, {int(res)}, {int(rounds)}, "
             f"{variant!r})))")
     try:
@@ -575,7 +575,6 @@ def run_targets(args, results: dict) -> list[dict]:
                               f"launches per frame; first call "
                               f"{fmt_t(ft['airlight']['first_s'])}){extra}" + (f"; {note}" if note else ""))})
         if args.frozen:
-            del scene, integs, ft
             rows.append(_frozen_row(name, target, R, rounds))
     if not args.target_scenes or "hg_halo" in args.target_scenes:
         log(f"[targets] hg_halo reduced vs unreduced {R}x{R}")

@@ -239,22 +239,34 @@ def radiance(medium: Medium, light: LitLight) -> list:
 
 def _linearized(medium: Medium, light: LitLight) -> list:
     """:func:`radiance` of a grey-valued sigma_t differentiated per channel (``medium.sigma_t_ad``):
-    the grey medium's radiance L (one set of E1 and residual nodes, at the detached grey value s),
-    plus per channel c the term (dL_c/ds) (sigma_t,c - detach(sigma_t,c)), zero in value and exact
-    in the first derivative. dL_c/ds (sigma_s held) is the tangent of one more grey evaluation,
-    forward mode from a leaf of its own, with every other parameter's tracking suspended: its
-    primal is the same as L's, and the other parameters' derivatives flow through L. The
-    per-channel path instead integrates once per channel, and its adjoint once more."""
-    base = replace(medium, sigma_t_ad=None)
-    out = radiance(base, light)
-    s = type(base.sigma_t[0])(dr.detach(base.sigma_t[0]))
+    the grey medium's radiance L (one set of E1 and residual nodes, at the grey value s, a leaf of
+    its own), plus per channel c the term (dL_c/ds) (sigma_t,c - detach(sigma_t,c)), zero in value
+    and exact in the first derivative; the other parameters' derivatives flow through L. The
+    per-channel path instead integrates once per channel, and its adjoint once more.
+
+    dL_c/ds (sigma_s held) is L's tangent from s alone: forward mode through L's own graph, which
+    keeps its edges for the pass that follows (traced once: hg_halo's reverse pass over all
+    parameters 5.1x -> 4.5x the primal, ``scripts/gradients.py``). Inside a symbolic region (the
+    light loop and lit-piece ifs of a shadowed scene) a second traversal of those kept edges crashes
+    Dr.Jit 1.5 (a segmentation fault in the outer ``forward_to``), so there the tangent comes from
+    one more grey evaluation, traced with every other parameter suspended."""
+    s = type(medium.sigma_t[0])(dr.detach(medium.sigma_t[0]))
     dr.enable_grad(s)
-    with dr.suspend_grad():
-        with dr.resume_grad(s):
-            L = radiance(replace(base, sigma_t=[s]), light)
-    dr.set_grad(s, 1.0)
+    grey = replace(medium, sigma_t=[s], sigma_t_ad=None)
+    if dr.flag(dr.JitFlag.SymbolicScope):
+        out = radiance(replace(medium, sigma_t_ad=None), light)
+        with dr.suspend_grad():
+            with dr.resume_grad(s):
+                L = radiance(grey, light)
+        keep = dr.ADFlag.Default
+    else:
+        out = L = radiance(grey, light)
+        keep = dr.ADFlag.ClearInterior | dr.ADFlag.ClearInput
     # (no dependence where the caller suspended derivatives: a light that reaches no ray)
-    dL = dr.forward_to(L, flags=dr.ADFlag.Default | dr.ADFlag.AllowNoGrad)
+    dr.forward_from(s, flags=keep | dr.ADFlag.AllowNoGrad)
+    dL = [dr.grad(x) for x in L]
+    for x in L:
+        dr.clear_grad(x)
     return [o + dr.detach(g) * (st - dr.detach(st)) for o, g, st in zip(out, dL, medium.sigma_t_ad)]
 
 

@@ -26,7 +26,7 @@ Conventions
   ``-inf`` at 0; ``+inf`` once it overflows (x > 93.4 in float32, x > 716 in float64).
 * Complex ``ei(z)``: :math:`\mathrm{Ei}(z)=-E_1(-z)+i\pi\,\mathrm{sign}(\mathrm{Im}\,z)` (cut on the
   negative real axis); on the real axis (``Im z == 0``) it equals the real ``ei``.
-* Derivatives (forward and reverse AD, through a ``drjit.CustomOp``, never through the iterations):
+* Derivatives (forward and reverse AD, attached to the value by :func:`_linearized`, never through the iterations):
   :math:`E_1'=-e^{-z}/z`, :math:`S'=S-1/z`, :math:`\mathrm{Ei}'=e^{z}/z`.  Complex gradients follow
   Dr.Jit's convention for holomorphic functions (checked on ``z*z``): forward mode propagates
   :math:`\delta f=f'(z)\,\delta z`, reverse mode accumulates :math:`\overline{f'(z)}\cdot\bar\partial`
@@ -717,30 +717,22 @@ def _exp_mul_signed(sgn, x, y, ar, ai, ctx):
     return half * (half * pr), half * (half * pi)
 
 
-class _SpecialOp(dr.CustomOp):
-    def eval(self, z, fn, kind, ctx):
-        self.fn, self.kind, self.ctx = fn, kind, ctx
-        self.z = z
-        self.out = _evaluate(z, fn, kind, ctx)
-        self.d = None
-        return self.out
-
-    def _d(self):
-        if self.d is None:
-            self.d = _derivative(self.z, self.out, self.fn, self.kind, self.ctx)
-        return self.d
-
-    def forward(self):
-        self.set_grad_out(self._d() * self.grad_in("z"))
-
-    def backward(self):
-        d = self._d()
-        if self.kind == "complex":
-            d = dr.conj(d)
-        self.set_grad_in("z", d * self.grad_out())
-
-    def name(self):
-        return f"special.{self.fn}"
+def _linearized(z, fn, kind, ctx):
+    """f(z) with its derivative attached: f(z0) + f'(z0) (z - z0), z0 = detach(z), zero in value and
+    exact in the first derivative, so AD never sees the regions' iterations, only this one product
+    (forward and reverse mode alike, in Dr.Jit's complex convention, as its own z*z). Not a
+    ``drjit.CustomOp``: one traversed forward (a grey sigma_t's tangent, ``dual._linearized``) and then
+    again crashed Dr.Jit 1.5, and every traversal called back into Python. A non-finite f'(z0) (only
+    at the poles, z -> 0) is taken as 0: the value stays f(z0), never NaN."""
+    z0 = dr.detach(z)
+    out = _evaluate(z0, fn, kind, ctx)
+    d = _derivative(z0, out, fn, kind, ctx)
+    if kind == "complex":
+        ok = dr.isfinite(d.real) & dr.isfinite(d.imag)
+        d = ctx.C(dr.select(ok, d.real, 0.0), dr.select(ok, d.imag, 0.0))
+    else:
+        d = dr.select(dr.isfinite(d), d, 0.0)
+    return out + d * (z - z0)
 
 
 def _apply(z, fn, right_half=False):
@@ -749,7 +741,7 @@ def _apply(z, fn, right_half=False):
         return type(z)(*[_apply(z[i], fn, right_half) for i in range(len(z))])
     tp = type(z)
     if dr.is_diff_v(z) and dr.grad_enabled(z):
-        out = dr.custom(_SpecialOp, z, fn, kind, ctx)
+        out = _linearized(z, fn, kind, ctx)
     else:
         out = _evaluate(dr.detach(z) if dr.is_diff_v(z) else z, fn, kind, ctx)
     if type(out) is not tp:

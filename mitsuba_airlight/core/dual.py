@@ -245,29 +245,17 @@ def _linearized(medium: Medium, light: LitLight) -> list:
     per-channel path instead integrates once per channel, and its adjoint once more.
 
     dL_c/ds (sigma_s held) is L's tangent from s alone: forward mode through L's own graph, which
-    keeps its edges for the pass that follows (traced once: hg_halo's reverse pass over all
-    parameters 5.1x -> 4.5x the primal, ``scripts/gradients.py``). Inside a symbolic region (the
-    light loop and lit-piece ifs of a shadowed scene) a second traversal of those kept edges crashes
-    Dr.Jit 1.5 (a segmentation fault in the outer ``forward_to``), so there the tangent comes from
-    one more grey evaluation, traced with every other parameter suspended."""
+    keeps its edges for the pass that follows (traced once, not twice: hg_halo's reverse pass over
+    all parameters 5.1x -> 4.5x the primal, ``scripts/gradients.py``)."""
     s = type(medium.sigma_t[0])(dr.detach(medium.sigma_t[0]))
     dr.enable_grad(s)
-    grey = replace(medium, sigma_t=[s], sigma_t_ad=None)
-    if dr.flag(dr.JitFlag.SymbolicScope):
-        out = radiance(replace(medium, sigma_t_ad=None), light)
-        with dr.suspend_grad():
-            with dr.resume_grad(s):
-                L = radiance(grey, light)
-        keep = dr.ADFlag.Default
-    else:
-        out = L = radiance(grey, light)
-        keep = dr.ADFlag.ClearInterior | dr.ADFlag.ClearInput
+    L = radiance(replace(medium, sigma_t=[s], sigma_t_ad=None), light)
     # (no dependence where the caller suspended derivatives: a light that reaches no ray)
-    dr.forward_from(s, flags=keep | dr.ADFlag.AllowNoGrad)
+    dr.forward_from(s, flags=dr.ADFlag.ClearInterior | dr.ADFlag.ClearInput | dr.ADFlag.AllowNoGrad)
     dL = [dr.grad(x) for x in L]
     for x in L:
-        dr.clear_grad(x)
-    return [o + dr.detach(g) * (st - dr.detach(st)) for o, g, st in zip(out, dL, medium.sigma_t_ad)]
+        dr.clear_grad(x)        # (else the tangent joins the adjoint or tangent of the pass that follows)
+    return [x + dr.detach(g) * (st - dr.detach(st)) for x, g, st in zip(L, dL, medium.sigma_t_ad)]
 
 
 def _tinted(medium: Medium, light: LitLight) -> list:

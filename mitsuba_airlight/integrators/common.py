@@ -235,8 +235,14 @@ class AnalyticBase(mi.SamplingIntegrator):
         film.put_block(block)
         return film.develop()
 
+    def _host_values_read(self, scene):
+        """A derivative pass's host reads done first (:meth:`SceneModel.hold_host_values`): read in
+        the middle of the trace, the first one waited for the camera-sample kernels launched before
+        it (3 ms of hg_halo's 37 ms reverse pass at 256^2)."""
+        return self.model(scene).hold_host_values()
+
     def render_forward(self, scene, params, sensor=0, seed=0, spp=0):
-        with dr.suspend_grad():
+        with self._host_values_read(scene), dr.suspend_grad():
             sensor, sampler, spp, ray, weight, pos = self._camera_samples(scene, sensor, seed, spp)
             with dr.resume_grad():
                 L, _, _ = self.sample(scene, sampler, ray, sensor.get_medium())
@@ -249,7 +255,7 @@ class AnalyticBase(mi.SamplingIntegrator):
             return self._splat(sensor.film(), spp, pos, dL * weight, mi.Float(0.0), ray.wavelengths)
 
     def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0):
-        with dr.suspend_grad():
+        with self._host_values_read(scene), dr.suspend_grad():
             sensor, sampler, spp, ray, weight, pos = self._camera_samples(scene, sensor, seed, spp)
             with dr.resume_grad():
                 stand_in = dr.zeros(mi.Spectrum, dr.width(pos))

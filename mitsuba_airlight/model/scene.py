@@ -718,12 +718,15 @@ class SceneModel:
         @contextlib.contextmanager
         def hold():
             global _HELD
+            if _HELD is not None:       # (nested: a derivative pass of a prepared frame) held already
+                yield tuple(sorted((k, repr(v)) for k, v in _HELD.items()))
+                return
             for obj in self.media + self.lights:
                 obj.validate()
             _HELD = {}
             try:
                 for mm in self.media:
-                    mm.grey(), mm.isotropic, mm.hg_g()
+                    mm.grey(), mm.grey_valued(), mm.isotropic, mm.hg_g()
                 for lm in self.lights:
                     if lm.is_spot:
                         lm.spot_angles()

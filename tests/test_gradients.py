@@ -556,3 +556,27 @@ def test_grey_sigma_t_differentiated_integrates_once(monkeypatch):
     assert np.abs(tan_once - tan_each).max() <= 2e-5 * np.abs(tan_each).max()
     assert np.abs(tan_once[..., 1]).max() > 0 and np.abs(tan_once[..., 0]).max() == 0
     assert ops_once * 1.3 < ops_each, (ops_once, ops_each)
+
+
+def test_shapeless_scene_derivative_passes_trace_no_bounded_stage(monkeypatch):
+    """A scene without shapes passes t = inf as a literal (``common.FOLD_UNBOUNDED``): its derivative
+    passes trace none of what only bounded segments need (the far end's E1 terms, the cancellation
+    test and its rule: ``dual._never``), and its gradients over every parameter equal those of the
+    same render with t traced as a value (which traces them all) to 1e-5."""
+    from mitsuba_airlight.integrators import common
+    scene = _halo()
+    params = mi.traverse(scene)
+    keys = [KEYS[k] for k in ("sigma_t", "albedo", "g", "intensity", "position")]
+    calls = []
+    for name in ("_fallback", "_cancellation", "_gauss_rule_v"):
+        real = getattr(dual, name)
+        monkeypatch.setattr(dual, name, lambda *a, _real=real, _name=name, **k: calls.append(_name) or _real(*a, **k))
+    ops_folded, _, grads_folded = _backward_kernels(scene, params, keys, RES * RES)
+    assert calls == [], calls
+    monkeypatch.setattr(common, "FOLD_UNBOUNDED", False)
+    ops_traced, _, grads_traced = _backward_kernels(scene, params, keys, RES * RES)
+    assert "_fallback" in calls                     # (the unfolded trace takes them)
+    for k, a, b in zip(keys, grads_folded, grads_traced):
+        a, b = np.ravel(np.asarray(a, dtype=float)), np.ravel(np.asarray(b, dtype=float))
+        assert np.all(np.isfinite(a)) and np.abs(a - b).max() <= 1e-5 * np.abs(b).max(), (k, a, b)
+    assert sum(ops_folded) < sum(ops_traced), (ops_folded, ops_traced)

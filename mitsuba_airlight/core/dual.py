@@ -350,6 +350,8 @@ def _halves(geo, ends) -> _Halves:
     fin_b = dr.isfinite(t_b64)
     has_near = t_a64 < geo.t_h64
     has_far = t_b64 > geo.t_h64        # always true for t_b = inf
+    if _never(fin_b):
+        has_far = type(fin_b)(True)    # (a literal: v_b = inf, w_b = 0 fold into the later stages)
     t_n = dr.select(has_near, dr.minimum(t_b, geo.t_h), t_a)
     t_f = dr.select(has_far, dr.maximum(t_a, geo.t_h), t_b)
     v_a = geo.v(t_a64)
@@ -384,7 +386,9 @@ def _exact_isotropic(geo, ends, medium: Medium, f0) -> list:
         return tuple((_T(geo, st, t_b, fin_b), _S(C, Hc, v_b).imag * ih) for st, Hc in zip(sigma_t, Hcs))
 
     args = (geo, fin_b, t_b, t_b64, tuple(medium.sigma_t), Hcs, ih)
-    if _branches(geo.h, medium.sigma_t, t_b, t_b64):
+    if _never(fin_b):
+        ends_b = tuple((F(0.0), F(0.0)) for _ in medium.sigma_t)
+    elif _branches(geo.h, medium.sigma_t, t_b, t_b64):
         ends_b = dr.if_stmt(args, fin_b, far_end,
                             lambda *a: tuple((F(0.0), F(0.0)) for _ in medium.sigma_t))
     else:
@@ -407,6 +411,14 @@ def _branches(*values) -> bool:
     ``tests/test_gradients.py::test_reverse_pass_is_one_adjoint_kernel``); there every lane computes
     both sides and selects."""
     return not dr.grad_enabled(values)
+
+
+def _never(mask) -> bool:
+    """Whether ``mask`` is the literal False: no lane can take the stage it gates, which is then not
+    traced at all (t_b = inf as a literal, a scene without shapes: ``common.FOLD_UNBOUNDED``; Dr.Jit
+    would fold its selects away, but only after tracing it, with its AD graph in derivative passes:
+    hg_halo's reverse pass 36.7 -> 32.0 ms and its primal 8.6 -> 7.7 ms at 256^2)."""
+    return mask.state == dr.VarState.Literal and not mask[0]
 
 
 def _peak_breakpoints(geo, hv: _Halves, plan: FitPlan, g):
@@ -497,9 +509,10 @@ def _lines(geo, hv: _Halves, f: Angular, line_near, line_far, line_min, H_min) -
     f_n = f(*_at(geo.point_v(hv.v_n)))
     f_f = f(*_at(geo.point_v(hv.v_f)))
     fin = dr.isfinite(hv.v_b)
-    f_b_fin = f(*_at(geo.point_v(dr.select(fin, hv.v_b, 1.0))))
-    f_b_inf = f(*_at(geo.point_far_end()))
-    f_b = [dr.select(fin, x, y) for x, y in zip(f_b_fin, f_b_inf)]
+    f_b = f(*_at(geo.point_far_end()))
+    if not _never(fin):
+        f_b_fin = f(*_at(geo.point_v(dr.select(fin, hv.v_b, 1.0))))
+        f_b = [dr.select(fin, x, y) for x, y in zip(f_b_fin, f_b)]
     r0, r1 = _chord(v_l, f_l, hv.v_n, f_n, line_min)
     v_top = dr.minimum(dr.minimum(hv.v_b, hv.v_f + X_RANGE / H_min), V_CAP * hv.v_f)
     w_T = -1.0 / v_top
@@ -542,7 +555,9 @@ def _endpoint_terms(geo, hv: _Halves, st, ih, reduced: bool) -> _Ends:
 
     # at t_b = inf, T_b = 0 multiplies them (and v_e = 1: S_e = S_h): only bounded segments evaluate
     # them, under a symbolic if (:func:`_branches`), saving 1 complex and 1 real E1 in open fog
-    if _branches(geo.h, st, hv):
+    if _never(hv.fin_b):
+        S_e, je_b, T_b = S_h, F(0.0), F(0.0)
+    elif _branches(geo.h, st, hv):
         S_e, je_b, T_b = dr.if_stmt((geo, hv, Hc, S_h), hv.fin_b, bounded_end,
                                     lambda geo, hv, Hc, S_h: (S_h, F(0.0), F(0.0)))
     else:
@@ -873,10 +888,13 @@ def _finalize(closed, geo, ends, medium: Medium, f: Angular, kinks_v) -> list:
     (``scripts/kernel_profile.py``). Not in a derivative pass (:func:`_branches`)."""
     _, _, t_a, t_b = ends
     length64 = t_b - t_a
-    if not _branches(closed):
+    bounded = dr.isfinite(t_b)
+    if _never(bounded):
+        out = closed
+    elif not _branches(closed):
         out = _fallback(closed, geo, ends, medium, f, kinks_v)
     else:
-        out = dr.if_stmt((tuple(closed), geo, ends, medium, kinks_v), dr.isfinite(t_b) & (length64 > 0),
+        out = dr.if_stmt((tuple(closed), geo, ends, medium, kinks_v), bounded & (length64 > 0),
                          lambda closed, geo, ends, medium, kinks_v: _fallback(closed, geo, ends, medium, f,
                                                                               kinks_v, branch=True),
                          lambda closed, *rest: closed)

@@ -36,6 +36,10 @@ Regions for :math:`\tilde\imath_k(x)`, :math:`k = 0..K` (float32, checked agains
   (``tests/test_dual.py::test_ratio_region_division_free_vs_mpmath``).
 * ``forward`` (:math:`x > x_f(K)`): upward recurrence :math:`i_{k+1} = i_{k-1} - (2k+1)/x\, i_k`, stable
   there because the second solution is exponentially small. Max rel. error 1e-6 for K ≤ 16.
+
+Derivatives: :func:`product_weights` attaches :math:`dW_j/dx` from the moments' recurrence relation
+(one more moment), not by AD through either region: within 1.8e-7 of :math:`\sum_j |W_j'| + |W_j|`
+for K ≤ 12, x in [1e-6, 1e4] (``tests/test_dual.py::test_product_weight_derivatives_vs_mpmath``).
 """
 from __future__ import annotations
 
@@ -174,10 +178,28 @@ def _ratio_fraction(inv_x, K: int, i0):
 def product_weights(x, K: int):
     r"""Weights :math:`W_j(x)`, j = 0..K, of the exponential product rule (see module docstring).
 
-    The nodes are symmetric, :math:`\tau_{K-j} = -\tau_j`, so :math:`A_{K-j,k} = (-1)^k A_{j,k}`:
-    each pair of weights is the sum and the difference of the even-k and the odd-k parts (and the
-    middle node of an even K has no odd part): about half the multiplications of the full product."""
-    ik = scaled_sph_bessel_i(x, K)
+    Where ``x`` tracks derivatives they are attached as :math:`W_j(x_0) + W_j'(x_0)(x - x_0)`
+    (:math:`x_0` = detach x, zero in value): :math:`W_j' = \sum_k A_{jk}	ilde\imath_k'` with
+    :math:`	ilde\imath_k' = (k	ilde\imath_{k-1} + (k+1)	ilde\imath_{k+1})/(2k+1) - 	ilde\imath_k`
+    (:math:`	ilde\imath_0' = 	ilde\imath_1 - 	ilde\imath_0`), one more moment. AD then never
+    sees the recurrences: their adjoint was a third of hg_halo's adjoint kernel (its reverse pass over
+    every parameter 4.0x -> 3.3x the primal, ``scripts/gradients.py``). Accuracy of W' (float32,
+    against mpmath): ``tests/test_dual.py::test_product_weight_derivatives_vs_mpmath``."""
+    if not dr.grad_enabled(x):
+        return _weights(scaled_sph_bessel_i(x, K), K)
+    x0 = dr.detach(x)
+    ik = scaled_sph_bessel_i(x0, K + 1)
+    d_ik = [ik[1] - ik[0]] + [(k * ik[k - 1] + (k + 1) * ik[k + 1]) * (1.0 / (2 * k + 1)) - ik[k]
+                              for k in range(1, K + 1)]
+    dx = x - x0
+    return [dr.fma(dw, dx, w) for w, dw in zip(_weights(ik[:K + 1], K), _weights(d_ik, K))]
+
+
+def _weights(ik, K: int):
+    """The weights from the moments: ``A @ ik``. The nodes are symmetric, :math:`\tau_{K-j} =
+    -\tau_j`, so :math:`A_{K-j,k} = (-1)^k A_{j,k}`: each pair of weights is the sum and the
+    difference of the even-k and the odd-k parts (and the middle node of an even K has no odd
+    part): about half the multiplications of the full product."""
     A = product_matrix(K)
 
     def part(j, ks):

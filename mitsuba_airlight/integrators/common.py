@@ -345,9 +345,14 @@ class AnalyticBase(mi.SamplingIntegrator):
         # a scene without shapes: every segment runs to infinity, a literal the trace folds (the
         # bounded segments' end terms, cancellation test and fallback rule are not traced at all)
         unbounded = FOLD_UNBOUNDED and not scene.shapes()
+        if unbounded:
+            # (nothing to intersect, cross or light: the camera stretch is all there is)
+            self._add_segment_radiance(model, ray, dr.full(mi.Float, dr.inf, dr.width(ray.o)), medium, active,
+                                       T_cam, L, sampler)
+            return L, mi.Bool(True), []
         for _ in range(n_iter):
             si = scene.ray_intersect(ray, active)
-            t_end = dr.full(mi.Float, dr.inf, dr.width(ray.o)) if unbounded else dr.select(si.is_valid(), si.t, dr.inf)
+            t_end = dr.select(si.is_valid(), si.t, dr.inf)
             # -- segment in each medium: [0, t_end) of the current ray, in the medium it starts in
             self._add_segment_radiance(model, ray, t_end, medium, active, T_cam, L, sampler)
             # -- camera transmittance: T_cam *= e^{-sigma_t t_end} (0 past a segment to infinity)

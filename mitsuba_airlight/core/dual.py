@@ -190,18 +190,10 @@ def _S(C, Hc, v):
     return e1_scaled(C(Hc * v, Hc), right_half=True)
 
 
-def _T(geo, sigma_t, t, finite=None):
-    """T(t) = exp(-sigma_t (t + r(t))), 0 at t = inf."""
-    if finite is None:
-        return dr.exp(-sigma_t * (t + geo.r(t)))
-    ts = dr.select(finite, t, geo.t_h)
-    return dr.select(finite, dr.exp(-sigma_t * (ts + geo.r(ts))), 0.0)
-
-
 def _T_v(geo, sigma_t, v):
-    """T at the point of parameter v (near or far half, v = -1/w): t + r = t_h + h v, so no distance
-    is formed (:func:`_T` takes r in double precision, a double sqrt per node). The sum has no
-    cancellation: t + r >= |p - o| >= |t_h|."""
+    """T(t) = exp(-sigma_t (t + r(t))) at the point of parameter v (near or far half, v = -1/w; v = inf:
+    0): t + r = t_h + h v, so no distance is formed (v is, in double precision, once per segment
+    end, and the residual's nodes form none). The sum has no cancellation: t + r >= |p - o| >= |t_h|."""
     return dr.exp(-sigma_t * dr.fma(geo.h, v, geo.t_h))
 
 
@@ -383,7 +375,8 @@ def _exact_isotropic(geo, ends, medium: Medium, f0) -> list:
     def far_end(geo, fin_b, t_b, t_b64, sigma_t, Hcs, ih):
         """(T_b, Im S(zeta_b) / h) per extinction channel (0 at t_b = inf)."""
         v_b = geo.v(dr.select(fin_b, t_b64, geo.t_h64))
-        return tuple((_T(geo, st, t_b, fin_b), _S(C, Hc, v_b).imag * ih) for st, Hc in zip(sigma_t, Hcs))
+        return tuple((dr.select(fin_b, _T_v(geo, st, v_b), 0.0), _S(C, Hc, v_b).imag * ih)
+                     for st, Hc in zip(sigma_t, Hcs))
 
     args = (geo, fin_b, t_b, t_b64, tuple(medium.sigma_t), Hcs, ih)
     if _never(fin_b):
@@ -393,7 +386,7 @@ def _exact_isotropic(geo, ends, medium: Medium, f0) -> list:
                             lambda *a: tuple((F(0.0), F(0.0)) for _ in medium.sigma_t))
     else:
         ends_b = far_end(*args)
-    terms = [(T_b, s_b, _T(geo, st, t_a), _S(C, Hc, v_a).imag * ih)
+    terms = [(T_b, s_b, _T_v(geo, st, v_a), _S(C, Hc, v_a).imag * ih)
              for st, Hc, (T_b, s_b) in zip(medium.sigma_t, Hcs, ends_b)]
     out = []
     for c, (ss, f) in enumerate(zip(medium.sigma_s, f0)):
@@ -551,7 +544,7 @@ def _endpoint_terms(geo, hv: _Halves, st, ih, reduced: bool) -> _Ends:
     def bounded_end(geo, hv, Hc, S_h):
         """S(H(v_e + i)), s(H v_b), T(t_b): a bounded segment's end terms"""
         return (_S(C, Hc, hv.v_e), _s1(Hc * dr.select(dr.isfinite(hv.v_b), hv.v_b, 1.0)),
-                _T(geo, st, hv.t_b, hv.fin_b))
+                dr.select(hv.fin_b, _T_v(geo, st, hv.v_e), 0.0))
 
     # at t_b = inf, T_b = 0 multiplies them (and v_e = 1: S_e = S_h): only bounded segments evaluate
     # them, under a symbolic if (:func:`_branches`), saving 1 complex and 1 real E1 in open fog
@@ -568,7 +561,7 @@ def _endpoint_terms(geo, hv: _Halves, st, ih, reduced: bool) -> _Ends:
     # the halves meet at the closest point, where t + r = t_h + h (no distance formed; t_h > t_a >= 0
     # there, so no cancellation): T_n and T_f are T_h, or the segment's own ends where a half is the
     # whole segment
-    T_a = _T(geo, st, hv.t_a)
+    T_a = _T_v(geo, st, hv.v_a)
     T_h = dr.exp(-st * (geo.t_h + geo.h))
     T_n = dr.select(hv.has_far, T_h, T_b)
     T_f = dr.select(hv.has_near, T_h, T_a)

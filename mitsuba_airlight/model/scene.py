@@ -157,21 +157,12 @@ class MediumModel:
         if "sigma_t.value.value" not in p or "albedo.value.value" not in p:
             raise SceneError(f"airlight: medium {self.name}: 'sigma_t' and 'albedo' must be constant "
                              f"(uniform/rgb/spectrum values, not volume grids)")
-        # validated again at every render (params.update() may have changed them), but read only
-        # when a parameter is another Dr.Jit variable than at the last validation (the variables are
-        # held, so their indices are not reused; an update makes a new one): each host read waits
-        # for the kernels in flight (0.3 ms of point_fog's frame)
-        held = [p[k] for k in ("sigma_t.value.value", "albedo.value.value", "scale") if k in p]
-        if self.phase.class_name() == HG:
-            held.append(traverse(self.phase)["g"])
-        same = _variables(held)
-        if self.__dict__.get("_validated_vars", (None,))[0] == same:
-            return
         sc = float(_values(p["scale"])[0]) if "scale" in p else 1.0
-        # checked only when the raw parameters changed: sampling the coefficients launches kernels
+        # validated again at every render (params.update() may have changed them; it may write a
+        # new value into the same Dr.Jit variable, so the values are read, not the variables compared),
+        # but checked only when the raw parameters changed: sampling the coefficients launches kernels
         raw = (tuple(_values(p["sigma_t.value.value"])), tuple(_values(p["albedo.value.value"])), sc, self.hg_g())
         if self.__dict__.get("_validated") == raw:
-            self._validated_vars = (same, held)
             return
         # the values the medium actually uses (in spectral variants the raw parameters of an rgb
         # spectrum are upsampling coefficients, not coefficients of the medium): sample them
@@ -196,21 +187,6 @@ class MediumModel:
         if g is not None and not (-1.0 < g < 1.0):
             raise SceneError(f"airlight: medium {self.name}: HG phase 'g' must satisfy |g| < 1, got {g}")
         self._validated = raw
-        self._validated_vars = (same, held)
-
-
-def _variables(values) -> tuple:
-    """The Dr.Jit variable indices of ``values`` (every component of each; a Python number, such as
-    a medium's ``scale``, by its value)."""
-    out = []
-    for x in values:
-        if not dr.is_array_v(x):
-            out.append(("value", float(x)))
-        elif dr.depth_v(x) > 1:
-            out.extend(c.index for c in x)
-        else:
-            out.append(x.index)
-    return tuple(out)
 
 
 def medium_coefficients(medium_ptr, p, wavelengths, active):

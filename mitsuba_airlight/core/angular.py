@@ -182,8 +182,8 @@ def product_weights(x, K: int):
     (:math:`x_0` = detach x, zero in value): :math:`W_j' = \sum_k A_{jk}	ilde\imath_k'` with
     :math:`	ilde\imath_k' = (k	ilde\imath_{k-1} + (k+1)	ilde\imath_{k+1})/(2k+1) - 	ilde\imath_k`
     (:math:`	ilde\imath_0' = 	ilde\imath_1 - 	ilde\imath_0`), one more moment. AD then never
-    sees the recurrences: their adjoint was a third of hg_halo's adjoint kernel (its reverse pass over
-    every parameter 4.0x -> 3.3x the primal, ``scripts/gradients.py``). Accuracy of W' (float32,
+    sees the recurrences (hg_halo's reverse pass over every parameter: 4.0x -> 3.4x the primal,
+    ``scripts/gradients.py``). Accuracy of W' (float32,
     against mpmath): ``tests/test_dual.py::test_product_weight_derivatives_vs_mpmath``."""
     if not dr.grad_enabled(x):
         return _weights(scaled_sph_bessel_i(x, K), K)

@@ -179,9 +179,9 @@ def product_weights(x, K: int):
     r"""Weights :math:`W_j(x)`, j = 0..K, of the exponential product rule (see module docstring).
 
     Where ``x`` tracks derivatives they are attached as :math:`W_j(x_0) + W_j'(x_0)(x - x_0)`
-    (:math:`x_0` = detach x, zero in value): :math:`W_j' = \sum_k A_{jk}	ilde\imath_k'` with
-    :math:`	ilde\imath_k' = (k	ilde\imath_{k-1} + (k+1)	ilde\imath_{k+1})/(2k+1) - 	ilde\imath_k`
-    (:math:`	ilde\imath_0' = 	ilde\imath_1 - 	ilde\imath_0`), one more moment. AD then never
+    (:math:`x_0` = detach x, zero in value): :math:`W_j' = \sum_k A_{jk}\tilde\imath_k'` with
+    :math:`\tilde\imath_k' = (k\tilde\imath_{k-1} + (k+1)\tilde\imath_{k+1})/(2k+1) - \tilde\imath_k`
+    (:math:`\tilde\imath_0' = \tilde\imath_1 - \tilde\imath_0`), one more moment. AD then never
     sees the recurrences (hg_halo's reverse pass over every parameter: 4.0x -> 3.4x the primal,
     ``scripts/gradients.py``). Accuracy of W' (float32,
     against mpmath): ``tests/test_dual.py::test_product_weight_derivatives_vs_mpmath``."""
@@ -196,7 +196,7 @@ def product_weights(x, K: int):
 
 
 def _weights(ik, K: int):
-    """The weights from the moments: ``A @ ik``. The nodes are symmetric, :math:`\tau_{K-j} =
+    r"""The weights from the moments: ``A @ ik``. The nodes are symmetric, :math:`\tau_{K-j} =
     -\tau_j`, so :math:`A_{K-j,k} = (-1)^k A_{j,k}`: each pair of weights is the sum and the
     difference of the even-k and the odd-k parts (and the middle node of an even K has no odd
     part): about half the multiplications of the full product."""

@@ -238,7 +238,8 @@ class AnalyticBase(mi.SamplingIntegrator):
     def _host_values_read(self, scene):
         """A derivative pass's host reads done first (:meth:`SceneModel.hold_host_values`): read in
         the middle of the trace, the first one waited for the camera-sample kernels launched before
-        it (3 ms of hg_halo's 37 ms reverse pass at 256^2)."""
+        it (hg_halo's reverse pass over all parameters: 4.51x -> 4.25x the primal at 256^2,
+        ``scripts/gradients.py``)."""
         return self.model(scene).hold_host_values()
 
     def render_forward(self, scene, params, sensor=0, seed=0, spp=0):

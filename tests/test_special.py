@@ -512,3 +512,25 @@ def test_e1_scaled_at_the_vacuum_clamp():
     assert np.all(np.isfinite(got))
     assert np.max(np.abs(got.real / ref.real - 1)) < 1e-6
     assert np.max(np.abs(got.imag / ref.imag - 1)) < 1e-6     # measured 7e-8 (Re and Im)
+
+
+def test_ad_at_the_pole_is_finite():
+    """At z = 0 (E1 = +inf, documented) the attached derivative is 0, not inf or NaN (it is taken
+    as 0 where it is not finite: ``special._linearized``), in both modes, real and complex; just
+    off the pole it is the analytic S' = S - 1/z, finite in float32."""
+    mi.set_variant("llvm_ad_rgb")
+    x = mi.Float([0.0, 1e-30, 1e-3])
+    dr.enable_grad(x)
+    y = sp.e1_scaled(x)
+    dr.backward_from(y)
+    g = dr.grad(x).numpy()
+    assert np.all(np.isfinite(g)) and g[0] == 0.0
+    np.testing.assert_allclose(g[2], float(mp.exp(1e-3) * mp.e1(1e-3) - 1e3), rtol=1e-5)
+    z = Complex2f(Float([0.0, 0.0]), Float([0.0, 1e-3]))
+    dr.enable_grad(z)
+    dr.set_grad(z, Complex2f(1.0, 0.0))
+    w = sp.e1(z)
+    dr.forward_to(w)
+    t = _np_complex(dr.grad(w))
+    assert np.all(np.isfinite(t)) and t[0] == 0
+    np.testing.assert_allclose(t[1], complex(-mp.exp(-1e-3j) / mp.mpc(0, 1e-3)), rtol=1e-5)

@@ -341,9 +341,8 @@ def _halves(geo, ends) -> _Halves:
     t_a, t_b, t_a64, t_b64 = ends
     fin_b = dr.isfinite(t_b64)
     has_near = t_a64 < geo.t_h64
-    has_far = t_b64 > geo.t_h64        # always true for t_b = inf
-    if _never(fin_b):
-        has_far = type(fin_b)(True)    # (a literal: v_b = inf, w_b = 0 fold into the later stages)
+    # always true for t_b = inf; a literal where t_b = inf is one (v_b = inf, w_b = 0 then fold)
+    has_far = type(fin_b)(True) if _never(fin_b) else t_b64 > geo.t_h64
     t_n = dr.select(has_near, dr.minimum(t_b, geo.t_h), t_a)
     t_f = dr.select(has_far, dr.maximum(t_a, geo.t_h), t_b)
     v_a = geo.v(t_a64)
@@ -378,14 +377,9 @@ def _exact_isotropic(geo, ends, medium: Medium, f0) -> list:
         return tuple((dr.select(fin_b, _T_v(geo, st, v_b), 0.0), _S(C, Hc, v_b).imag * ih)
                      for st, Hc in zip(sigma_t, Hcs))
 
-    args = (geo, fin_b, t_b, t_b64, tuple(medium.sigma_t), Hcs, ih)
-    if _never(fin_b):
-        ends_b = tuple((F(0.0), F(0.0)) for _ in medium.sigma_t)
-    elif _branches(geo.h, medium.sigma_t, t_b, t_b64):
-        ends_b = dr.if_stmt(args, fin_b, far_end,
-                            lambda *a: tuple((F(0.0), F(0.0)) for _ in medium.sigma_t))
-    else:
-        ends_b = far_end(*args)
+    ends_b = _bounded_only(fin_b, (geo, fin_b, t_b, t_b64, tuple(medium.sigma_t), Hcs, ih), far_end,
+                           lambda *a: tuple((F(0.0), F(0.0)) for _ in medium.sigma_t),
+                           geo.h, medium.sigma_t, t_b, t_b64)
     terms = [(T_b, s_b, _T_v(geo, st, v_a), _S(C, Hc, v_a).imag * ih)
              for st, Hc, (T_b, s_b) in zip(medium.sigma_t, Hcs, ends_b)]
     out = []
@@ -412,6 +406,18 @@ def _never(mask) -> bool:
     would fold its selects away, but only after tracing it, with its AD graph in derivative passes:
     hg_halo's reverse pass 36.7 -> 32.0 ms and its primal 8.6 -> 7.7 ms at 256^2)."""
     return mask.state == dr.VarState.Literal and not mask[0]
+
+
+def _bounded_only(fin_b, args, bounded, unbounded, *reads):
+    """``bounded(*args)`` on the lanes of bounded segments (``fin_b``), ``unbounded(*args)`` on the
+    others, for a stage that only bounded segments need: not traced where no segment is bounded
+    (:func:`_never`), under a symbolic ``if`` where it may branch (:func:`_branches` of ``reads``,
+    what the stage reads), else evaluated on every lane (``bounded`` selects by ``fin_b`` itself)."""
+    if _never(fin_b):
+        return unbounded(*args)
+    if _branches(*reads):
+        return dr.if_stmt(args, fin_b, bounded, unbounded)
+    return bounded(*args)
 
 
 def _peak_breakpoints(geo, hv: _Halves, plan: FitPlan, g):
@@ -548,13 +554,8 @@ def _endpoint_terms(geo, hv: _Halves, st, ih, reduced: bool) -> _Ends:
 
     # at t_b = inf, T_b = 0 multiplies them (and v_e = 1: S_e = S_h): only bounded segments evaluate
     # them, under a symbolic if (:func:`_branches`), saving 1 complex and 1 real E1 in open fog
-    if _never(hv.fin_b):
-        S_e, je_b, T_b = S_h, F(0.0), F(0.0)
-    elif _branches(geo.h, st, hv):
-        S_e, je_b, T_b = dr.if_stmt((geo, hv, Hc, S_h), hv.fin_b, bounded_end,
-                                    lambda geo, hv, Hc, S_h: (S_h, F(0.0), F(0.0)))
-    else:
-        S_e, je_b, T_b = bounded_end(geo, hv, Hc, S_h)
+    S_e, je_b, T_b = _bounded_only(hv.fin_b, (geo, hv, Hc, S_h), bounded_end,
+                                   lambda geo, hv, Hc, S_h: (S_h, F(0.0), F(0.0)), geo.h, st, hv)
     S_hf = S_h if reduced else dr.conj(e1_scaled(dr.conj(C(Hc, Hc)), right_half=True))
     S_n = _pick(hv.has_far, S_h, S_e)
     S_f = _pick(hv.has_near, S_hf, S_a)

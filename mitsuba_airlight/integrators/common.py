@@ -337,20 +337,19 @@ class AnalyticBase(mi.SamplingIntegrator):
         medium = mi.MediumPtr(medium) if medium is not None else dr.zeros(mi.MediumPtr)
         L = mi.Spectrum(0.0)
         T_cam = mi.Spectrum(1.0)
+        if FOLD_UNBOUNDED and not scene.shapes():
+            # a scene without shapes: nothing to intersect, cross or light, the camera stretch is all
+            # there is, and it runs to infinity, a literal the trace folds (the bounded segments' end
+            # terms, cancellation test and fallback rule are not traced at all)
+            self._add_segment_radiance(model, ray, dr.full(mi.Float, dr.inf, dr.width(ray.o)), medium, active,
+                                       T_cam, L, sampler)
+            return L, mi.Bool(True), []
         boundaries = any(sh.is_medium_transition() or _is_null_bsdf(sh.bsdf())
                          for sh in scene.shapes())
         n_iter = 1 + (self.max_crossings if boundaries else 0)
         surface_si = dr.zeros(mi.SurfaceInteraction3f)
         surface_medium = dr.zeros(mi.MediumPtr)
         at_surface = mi.Bool(False)
-        # a scene without shapes: every segment runs to infinity, a literal the trace folds (the
-        # bounded segments' end terms, cancellation test and fallback rule are not traced at all)
-        unbounded = FOLD_UNBOUNDED and not scene.shapes()
-        if unbounded:
-            # (nothing to intersect, cross or light: the camera stretch is all there is)
-            self._add_segment_radiance(model, ray, dr.full(mi.Float, dr.inf, dr.width(ray.o)), medium, active,
-                                       T_cam, L, sampler)
-            return L, mi.Bool(True), []
         for _ in range(n_iter):
             si = scene.ray_intersect(ray, active)
             t_end = dr.select(si.is_valid(), si.t, dr.inf)

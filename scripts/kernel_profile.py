@@ -36,8 +36,11 @@ the difference to the full kernel:
 * ``ladder from the peak``: an HG peak's residual breakpoints at fixed multiples of the lobe width
   (``k eps``, graded from the peak rather than from the segment's end, as before issue 15's last
   session); a slightly different image (the same fit error bound, README degree table);
-* ``distance per node``: the same image to float32 rounding, each residual node's transmittance
-  from t + r(t) with r in double precision (``dual._T``) instead of t + r = t_h + h v (``dual._T_v``);
+* ``weights by moments``: the same image to float32 rounding, the product weights by the Bessel moments
+  at every x, not by their Taylor series where x <= ``angular.SERIES_X``;
+* ``far Bessel piece``: a slightly different image (more accurate, the README's degree table), every
+  far half with its Bessel piece in v, also where the w rule takes a narrow forward lobe's far half whole
+  (``dual.W_ONLY``);
 * ``float gathers``: the same image, the light loops reading each light's parameters (and its
   occluders' setup) with a gather per float32 value instead of packet gathers (``lanes.PACKED``);
 * ``ends traced``: the same image, a scene without shapes tracing its segments' end t as a value
@@ -130,9 +133,11 @@ def main(argv=None) -> int:
         ("rule pieces unrolled", {"type": "airlight"},
          [(dual, "_gauss_rule_v", lambda *a, loop=False, _f=dual._gauss_rule_v: _f(*a))]),
         ("ladder from the peak", {"type": "airlight"}, [(dual, "_peak_breakpoints", _ladder_from_peak)]),
-        # ... and each residual node's transmittance from the distance r(t) in double precision
-        ("distance per node", {"type": "airlight"},
-         [(dual, "_T_v", lambda geo, st, v: dual._T(geo, st, geo.point_v(v)[0]))]),
+        # ... and the product weights by the Bessel moments at every x (no series region)
+        ("weights by moments", {"type": "airlight"},
+         [(angular, "_plain_weights", lambda x, K: angular._weights(angular.scaled_sph_bessel_i(x, K), K))]),
+        # ... and every far half with its Bessel piece in v, even where the w rule takes it whole
+        ("far Bessel piece", {"type": "airlight"}, [(dual, "W_ONLY", -1.0)]),
         # ... and the light loops read each light's parameters with a gather per value, not packets
         ("float gathers", {"type": "airlight"}, [(lanes, "PACKED", False)]),
         # ... and a scene without shapes traces its segments' ends as values, not the literal inf

@@ -451,6 +451,55 @@ def test_ratio_region_division_free_vs_mpmath(K):
     assert np.all(np.isfinite(vals))
 
 
+@pytest.mark.parametrize("K", [0, 1, 2, 4, 6, 8, 9, 12, 16])
+def test_series_region_vs_mpmath(K):
+    """The product weights' series region (x <= SERIES_X): the truncated Taylor coefficients,
+    summed in float64, within 3e-8 of sum |W_j| of mpmath's A @ i~(x) (float32 kernels: the tail
+    bound 2^-26 x 2) and the float64 set within 1e-14; the float32 kernel's weights (the series by
+    Horner under its symbolic if, the moments beyond, both regions in one array) within 3e-7 of
+    sum |W_j| (measured 5.1e-8 in the series region) on [0, 10]."""
+    from drjit.llvm.ad import Float
+    X = angular.SERIES_X
+    xs = np.concatenate([[0.0, 1e-30, 1e-6, 1e-3], np.geomspace(1e-2, X, 30), np.geomspace(X * 1.001, 10.0, 10)])
+    A = angular.product_matrix(K)
+    mp.mp.dps = 30
+    bk = lambda k, t: (mp.mpf(1) if k == 0 else mp.mpf(0)) if t == 0 else \
+        mp.exp(-t) * mp.sqrt(mp.pi / (2 * t)) * mp.besseli(k + 0.5, t)  # noqa: E731
+    ref = np.array([A @ np.array([float(bk(k, mp.mpf(float(x)))) for k in range(K + 1)]) for x in f32(xs)])
+    scale = np.abs(ref).sum(1)
+    series = xs <= X
+    for double, tol in ((False, 3e-8), (True, 1e-14)):
+        c = angular.series_coefficients(K, double)
+        W = np.array([[np.polyval(row[::-1], x) for row in c] for x in f32(xs)[series]])
+        err = np.max(np.abs(W - ref[series]).max(1) / scale[series])
+        assert err <= tol, (double, err)
+    got = np.array([np.asarray(w.numpy(), dtype=float) for w in angular.product_weights(Float(xs), K)]).T
+    err = np.abs(got - ref).max(1) / scale
+    assert np.max(err) <= 3e-7, (np.argmax(err), np.max(err))
+
+
+@pytest.mark.parametrize("g", [0.6, 0.75, 0.9])
+def test_far_half_of_a_forward_lobe_near_the_light(g):
+    """A narrow forward lobe's far half starting optically close to the light (sigma_t h v_f from
+    0.01 to 16, on both sides of dual.W_ONLY): lights beside, ahead of and behind the camera, t_b
+    finite and infinite, float32 and float64, against the float64 quadrature: within 1e-5 (measured
+    4.6e-6 at g = 0.9; the far half's Bessel piece over [v_f, 3 v_f], which converges at the
+    interpolation rate where H delta is large, gave 3.7e-5, the gate only at sigma_t h v_f > 8)."""
+    rows = []
+    for th, h in ((-0.3, 1.0), (0.0, 1.0), (-3.0, 0.5), (2.0, 0.3)):
+        v_f = 1.0 if th > 0 else (math.hypot(th, h) - th) / h
+        for Hv in (0.01, 0.3, 1.0, 2.0, 4.0, 8.0, 12.0, 16.0):
+            for tb in (math.inf, max(th, 0.0) + 3.0):
+                rows.append(([h, 0.0, th], Hv / (h * v_f), tb))
+    o, d = np.zeros(3), np.array([0.0, 0.0, 1.0])
+    for p, st, tb in rows:
+        ref = reference.inscatter(o, d, 0.0, tb, p, 1.0, st, 0.8 * f32(st), phase=g)
+        for double in (False, True):
+            got = dual.evaluate_numpy(o, d, 0.0, tb, p, st, 0.8 * st, 1.0, g=g, double=double)[0]
+            if ref > 1e-25 or double:     # (float32 transmittance underflows below)
+                assert abs(got - ref) <= 1e-5 * ref, (p, st, tb, double, got, ref)
+
+
 @pytest.mark.parametrize("K", [1, 2, 4, 6, 8, 9, 12])
 def test_product_weight_derivatives_vs_mpmath(K):
     """d W_j / dx of the product weights in a derivative pass (attached by the moments' recurrence

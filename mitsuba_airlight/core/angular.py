@@ -21,7 +21,22 @@ is never sampled), and each weight is a short sum of scaled modified spherical B
 reduction through monomials and a division by :math:`1+v^2`, whose coefficients grow like
 :math:`\rho^K` and cancel (measured in ``tests/test_dual.py``).
 
-Regions for :math:`\tilde\imath_k(x)`, :math:`k = 0..K` (float32, checked against mpmath in the tests):
+Regions of the weights (float32, checked against mpmath in the tests):
+
+* ``series`` (:math:`x \le` :data:`SERIES_X` = 0.5, thin media and short pieces: hg_halo's pieces have
+  x <= 0.34): the Taylor series :math:`W_j(x) = \sum_{m \le M} c_{jm} x^m`,
+  :math:`c_{jm} = (-1)^m/m! \int_{-1}^{1}(1+\tau)^m \ell_j(\tau)\,d\tau` (a 64-point Gauss rule in
+  float64, exact for these polynomials), by Horner, traced under a symbolic ``if`` in passes without
+  derivatives (SIMD packets of larger x take the moments below). M (:func:`series_coefficients`) makes
+  the tail bound :math:`\sum_{m > M} |c_{jm}| X^m` at most :math:`2^{-26}\sum_j w_j` (M = 10 for
+  K <= 6, 9 beyond; float64 kernels: :math:`2^{-55}`, M = 17). Max error in float32 5.1e-8 of
+  :math:`\sum_j |W_j|` for K <= 16 (the moments there: 1.0e-7), the truncation alone 1.5e-8
+  (``tests/test_dual.py::test_series_region_vs_mpmath``). No division and no exponential: 7 x 10
+  fma at K = 6, against the moments' 2 divisions, an exponential and about 120 operations
+  (hg_halo's frame at 512², every piece in this region: 21.4 -> 20.4 ms, one A/B run).
+
+Regions for the moments :math:`\tilde\imath_k(x)`, :math:`k = 0..K`, elsewhere (float32, checked
+against mpmath in the tests):
 
 * ``ratio`` (:math:`x \le x_f(K) = \max(10, (K+2)^2/4)`): Miller's backward recurrence started at
   :math:`k = K + 12..24` (:func:`miller_extra`), normalized by :math:`\tilde\imath_0 =
@@ -186,13 +201,64 @@ def product_weights(x, K: int):
     ``scripts/gradients.py``). Accuracy of W' (float32,
     against mpmath): ``tests/test_dual.py::test_product_weight_derivatives_vs_mpmath``."""
     if not dr.grad_enabled(x):
-        return _weights(scaled_sph_bessel_i(x, K), K)
+        return _plain_weights(x, K)
     x0 = dr.detach(x)
     ik = scaled_sph_bessel_i(x0, K + 1)
     d_ik = [ik[1] - ik[0]] + [(k * ik[k - 1] + (k + 1) * ik[k + 1]) * (1.0 / (2 * k + 1)) - ik[k]
                               for k in range(1, K + 1)]
     dx = x - x0
     return [dr.fma(dw, dx, w) for w, dw in zip(_weights(ik[:K + 1], K), _weights(d_ik, K))]
+
+
+#: the product weights' ``series`` region: x <= SERIES_X (see the module docstring)
+SERIES_X = 0.5
+
+
+@functools.lru_cache(maxsize=None)
+def series_coefficients(K: int, double: bool = False) -> np.ndarray:
+    r"""``c[j, m]``, m = 0..M, of the ``series`` region: :math:`W_j(x) = \sum_m c_{jm} x^m` on
+    :math:`x \le` :data:`SERIES_X`, with M the first order whose tail bound
+    :math:`\max_j \sum_{m > M} |c_{jm}|\,X^m` is below :math:`2^{-26}` (``double``: :math:`2^{-55}`)
+    times :math:`\sum_j w_j = 2`. For m <= K + 1 the Gauss rule is exact and
+    :math:`c_{jm} = w_j (-(1+\tau_j))^m/m!`: the series is that of :math:`w_j e^{-x(1+\tau_j)}` up to
+    there."""
+    tau, _ = gauss_legendre(K + 1)
+    T, Wt = gauss_legendre(64)
+    ell = np.ones((K + 1, T.size))
+    for j in range(K + 1):
+        for i in range(K + 1):
+            if i != j:
+                ell[j] *= (T - tau[i]) / (tau[j] - tau[i])
+    m_max = 60
+    c = np.array([[(-1) ** m / math.factorial(m) * float((ell[j] * (1.0 + T) ** m) @ Wt)
+                   for m in range(m_max + 1)] for j in range(K + 1)])
+    tol = 2.0 * (2.0 ** -55 if double else 2.0 ** -26)
+    powers = SERIES_X ** np.arange(m_max + 1)
+    for M in range(m_max):
+        if np.max(np.sum(np.abs(c[:, M + 1:]) * powers[M + 1:], axis=1)) <= tol:
+            return c[:, :M + 1]
+    raise ValueError(f"series region: no order below {m_max} for K = {K}")
+
+
+def _plain_weights(x, K: int):
+    """The weights in a pass without derivatives: the ``series`` region by Horner under a symbolic
+    ``if`` on x <= :data:`SERIES_X`, else the Bessel moments (SIMD packets with a lane in the other
+    region evaluate both)."""
+    c = series_coefficients(K, dr.type_v(type(x)) == dr.VarType.Float64)
+
+    def series(x):
+        out = []
+        for row in c:
+            acc = type(x)(float(row[-1]))
+            for cm in row[-2::-1]:
+                acc = dr.fma(acc, x, float(cm))
+            out.append(acc)
+        return out
+
+    def moments(x):
+        return _weights(scaled_sph_bessel_i(x, K), K)
+
+    return list(dr.if_stmt((x,), x <= SERIES_X, series, moments, label="airlight product weights"))
 
 
 def _weights(ik, K: int):

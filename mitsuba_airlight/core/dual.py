@@ -103,6 +103,18 @@ from mitsuba_airlight.core.special import e1_scaled
 X_RANGE = 12.0
 #: the far-half Bessel piece ends at most at V_CAP * v_f (beyond: Gauss in w)
 V_CAP = 3.0
+#: where a narrow forward HG lobe's far half (g > G_SPLIT) starts optically close to the light,
+#: sigma_t,max h v_f <= W_ONLY, it takes no Bessel piece and no line: the Gauss rule in w carries all
+#: of f from w_f on (with the exact end piece R_b). Measured against the float64 quadrature (K = 6,
+#: lights beside, behind and ahead of the camera, t_b finite and infinite; one-off runs): at
+#: sigma h v_f = 1, 2, 4, 8 the Bessel piece over [v_f, 3 v_f] is off by up to 2.5e-6, 7.4e-6,
+#: 3.7e-5, 3.1e-5 at g = 0.9 (x = H delta is large there: the product rule converges at the
+#: interpolation rate), the w rule alone by up to 1.4e-6, 1.6e-6, 3.5e-8, 1.2e-6; at 16 the Bessel
+#: piece is the better (1.1e-6 against 3.4e-6). Not for other f: at g = -0.5 (the backward peak at
+#: w -> 0 with no ladder) the w rule alone was 6.2e-4 off, and for a nearly constant f (g = 1e-4)
+#: 7.3e-6 against 6e-9 with the far line. The degree table's maxima at g = 0.6 ... 0.99 are unchanged
+#: or lower (README); a thin medium skips a piece of K+1 nodes per segment (hg_halo: every segment)
+W_ONLY = 8.0
 #: segments shorter than SHORT * (|t_h| + h + segment scale) use a Gauss rule instead of differences
 SHORT = 1e-3
 #: a segment whose subtended angle at the light (in atan v) is below ALIGNED times the angle left
@@ -475,7 +487,8 @@ def _line_min(geo, medium: Medium):
 class _Lines(NamedTuple):
     """The lines through two values of f per half: near l(v) = r0 + r1 v on [v_l, v_n], far
     l(w) = s0 + s1 w on [w_f, w_m] (lists per channel; 0 on a half below line_min); v_top, w_T: where
-    the far residual's v piece ends and its w piece starts; R_b: the far residual at w_b."""
+    the far residual's v piece ends and its w piece starts (v_top = v_f where the w rule takes the
+    whole far half, :data:`W_ONLY`); R_b: the far residual at w_b."""
     r0: list
     r1: list
     s0: list
@@ -495,14 +508,15 @@ def _chord(x0, f0, x1, f1, line_min):
     return a, b
 
 
-def _lines(geo, hv: _Halves, f: Angular, line_near, line_far, line_min, H_min) -> _Lines:
+def _lines(geo, hv: _Halves, f: Angular, line_near, line_far, line_min, H_min, w_only=None) -> _Lines:
     """Closed-form line terms' coefficients: the chord of f on each half, integrated exactly by the
     I/J terms. Hazard: a chord at or across the peak of a narrow HG lobe leaves a residual of the
     opposite sign, larger than f (float32 cancellation of line and residual, 2e-3 at g = 0.99 near
     the ray; a poor degree-6 fit across a backward lobe's flank, 7.5e-4 at g = -0.9, now 7e-6). So
     the near line starts at v_l = v_a but not below the top of a forward lobe's ladder, and the far
     line ends at v_m = v_top (where e^{-H_min (v - v_f)} has fallen by e^{-X_RANGE}, or V_CAP v_f),
-    not at v_b, and not beyond the bottom of a backward lobe's ladder."""
+    not at v_b, and not beyond the bottom of a backward lobe's ladder. ``w_only``: the lanes whose far
+    half the w rule takes whole (:data:`W_ONLY`; None: none), without a far line (v_m = v_f)."""
     v_l = dr.clip(line_near, hv.v_a, hv.v_n) if line_near is not None else hv.v_a
     f_l = f(*_at(geo.point_v(v_l)))
     f_n = f(*_at(geo.point_v(hv.v_n)))
@@ -514,6 +528,8 @@ def _lines(geo, hv: _Halves, f: Angular, line_near, line_far, line_min, H_min) -
         f_b = [dr.select(fin, x, y) for x, y in zip(f_b_fin, f_b)]
     r0, r1 = _chord(v_l, f_l, hv.v_n, f_n, line_min)
     v_top = dr.minimum(dr.minimum(hv.v_b, hv.v_f + X_RANGE / H_min), V_CAP * hv.v_f)
+    if w_only is not None:
+        v_top = dr.select(w_only, hv.v_f, v_top)
     w_T = -1.0 / v_top
     v_m = dr.clip(line_far, hv.v_f, v_top) if line_far is not None else v_top
     w_m = -1.0 / v_m
@@ -580,13 +596,17 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
     (:func:`_lines`, :func:`_endpoint_terms`) integrate the chords exactly; the residual
     (f - l)/(1+v^2) is integrated by the exact exponential product rule on pieces split at the kinks
     of f and the HG peak's breakpoints (no extra E1): near half in v (:func:`_residual_v`), far half in
-    v up to v_top and beyond in w (:func:`_residual_w`)."""
+    v up to v_top and beyond in w (:func:`_residual_w`), or all in w where it starts optically close
+    to the light (:data:`W_ONLY`: the v piece is then empty, and skipped in primal passes)."""
     F = type(geo.h)
     f, plan, nc = spec.f, spec.plan, medium.channels()
     hv = _halves(geo, ends)
     peak_near, peak_far, line_near, line_far = _peak_breakpoints(geo, hv, plan, spec.g)
     line_min, H_min = _line_min(geo, medium)
-    ln = _lines(geo, hv, f, line_near, line_far, line_min, H_min)
+    # only a narrow forward lobe's far half (W_ONLY): a backward lobe peaks there, and a nearly
+    # constant f is better served by the far line
+    w_only = medium.sigma_t_max() * (geo.h * hv.v_f) <= W_ONLY if plan.ladder and plan.forward else None
+    ln = _lines(geo, hv, f, line_near, line_far, line_min, H_min, w_only)
     bps_near, bps_far = _sort(kinks_v + peak_near), _sort(kinks_v + peak_far)
     ih = 1.0 / geo.h
     K = plan.degree
@@ -599,8 +619,9 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
         e = _endpoint_terms(geo, hv, st, ih, plan.reduced)
         near = _residual_v(geo, st, H, f, K, hv.v_a, hv.v_n, bps_near,
                            lambda v, c: ln.r0[c] + ln.r1[c] * v, nc, ih, skip)
-        far_v = _residual_v(geo, st, H, f, K, hv.v_f, ln.v_top, bps_far,
-                            lambda v, c: ln.s0[c] - ln.s1[c] / v, nc, ih, skip)
+        far_v = _maybe_empty(lambda lo, hi: _residual_v(geo, st, H, f, K, lo, hi, bps_far,
+                                                        lambda v, c: ln.s0[c] - ln.s1[c] / v, nc, ih, skip),
+                             hv.v_f, ln.v_top, nc, skip and w_only is not None)
         far_w = _residual_w(geo, st, H, f, K, ln.w_T, hv.w_b, bps_far,
                             lambda w, c: ln.s0[c] + ln.s1[c] * w, ln.R_b, e.T_b, e.je_b, nc, ih, skip)
         for c in (range(nc) if medium.grey else [gi]):

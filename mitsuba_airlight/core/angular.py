@@ -33,7 +33,8 @@ Regions of the weights (float32, checked against mpmath in the tests):
   :math:`\sum_j |W_j|` for K <= 16 (the moments there: 1.0e-7), the truncation alone 1.5e-8
   (``tests/test_dual.py::test_series_region_vs_mpmath``). No division and no exponential: 7 x 10
   fma at K = 6, against the moments' 2 divisions, an exponential and about 120 operations
-  (hg_halo's frame at 512², every piece in this region: 21.4 -> 20.4 ms, one A/B run).
+  (hg_halo at 512², every piece in this region: 0.5 ms of 15.3 ms of kernels,
+  ``scripts/kernel_profile.py`` variant ``weights by moments``).
 
 Regions for the moments :math:`\tilde\imath_k(x)`, :math:`k = 0..K`, elsewhere (float32, checked
 against mpmath in the tests):

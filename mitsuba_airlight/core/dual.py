@@ -113,7 +113,9 @@ V_CAP = 3.0
 #: piece is the better (1.1e-6 against 3.4e-6). Not for other f: at g = -0.5 (the backward peak at
 #: w -> 0 with no ladder) the w rule alone was 6.2e-4 off, and for a nearly constant f (g = 1e-4)
 #: 7.3e-6 against 6e-9 with the far line. The degree table's maxima at g = 0.6 ... 0.99 are unchanged
-#: or lower (README); a thin medium skips a piece of K+1 nodes per segment (hg_halo: every segment)
+#: or lower (README). The Bessel piece is then empty and skipped in primal passes, but that bought
+#: no measurable time (hg_halo, every segment there: ``scripts/kernel_profile.py`` variant ``far
+#: Bessel piece``, +0.1 ms of 14.8 ms of kernels): the gain is the accuracy
 W_ONLY = 8.0
 #: segments shorter than SHORT * (|t_h| + h + segment scale) use a Gauss rule instead of differences
 SHORT = 1e-3

@@ -315,6 +315,27 @@ def test_bad_integrator_parameter(spec, words):
         assert w in str(ei.value), str(ei.value)
 
 
+@pytest.mark.parametrize("kind", ["airlight", "raymarch", "equiangular"])
+def test_volpath_depth_parameters(kind):
+    """A volpath scene's max_depth / rr_depth (Mitsuba's own scenes pass them to $integrator):
+    max_depth 2 and rr_depth are accepted and change nothing; a deeper path names max_depth and the
+    way out, and renders single scattering with unsupported="ignore"; 0 and 1 are refused."""
+    base = np.asarray(mi.render(mi.load_dict(scene_dict(integrator={"type": kind})), spp=1))
+    same = np.asarray(mi.render(mi.load_dict(scene_dict(integrator={"type": kind, "max_depth": 2,
+                                                                    "rr_depth": 3})), spp=1))
+    assert np.array_equal(base, same)
+    for depth, words in ((-1, ("max_depth", "-1", "multiple scattering", "unsupported")),
+                         (8, ("max_depth", "8", "max_depth=2")), (1, ("max_depth", "= 1", "volpath"))):
+        with pytest.raises(Exception) as ei:
+            mi.load_dict(scene_dict(integrator={"type": kind, "max_depth": depth}))
+        for w in words:
+            assert w in str(ei.value), (depth, str(ei.value))
+    ignored = mi.load_dict(scene_dict(integrator={"type": kind, "max_depth": -1, "unsupported": "ignore"}))
+    assert np.array_equal(np.asarray(mi.render(ignored, spp=1)), base)
+    with pytest.raises(Exception):
+        mi.load_dict(scene_dict(integrator={"type": kind, "max_depth": 1, "unsupported": "ignore"}))
+
+
 def test_variant_without_llvm_rejected():
     try:
         with pytest.raises(AirlightEnvironmentError) as ei:

@@ -97,6 +97,13 @@ class AirlightIntegrator(AnalyticBase):
        - Hide directly visible emitters. Point and spot lights are never directly visible; kept for
          compatibility with ``volpath`` scenes. (Default: |false|)
 
+     * - max_depth, rr_depth
+       - |int|
+       - Accepted for ``volpath`` scenes: ``max_depth`` 2 (the default) is what this integrator
+         computes; -1 or above 2 (multiple scattering) raises a :class:`SceneError` unless
+         ``unsupported="ignore"`` (then single scattering is rendered), 0 and 1 always do.
+         ``rr_depth`` has no effect (no random walk).
+
      * - max_crossings
        - |int|
        - Most null-BSDF medium boundaries followed along a camera ray (e.g. 2 for a fog box seen
@@ -105,8 +112,9 @@ class AirlightIntegrator(AnalyticBase):
      * - unsupported
        - |string|
        - What to do with emitters the analytic model cannot represent (area, environment,
-         directional, textured lights): ``"error"`` raises a :class:`SceneError` at the first render
-         naming the plugin; ``"ignore"`` renders without them. (Default: ``"error"``)
+         directional, textured lights) and with a ``max_depth`` above 2: ``"error"`` raises a
+         :class:`SceneError` naming the plugin or parameter (emitters at the first render);
+         ``"ignore"`` renders without them, single scattering only. (Default: ``"error"``)
 
     Renders single scattering from ``point`` and ``spot`` lights in ``homogeneous`` media in closed
     form (the reduced dual formulation of Pegoraro et al.), plus direct lighting of the first

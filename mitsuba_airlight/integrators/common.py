@@ -33,6 +33,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         if self.unsupported not in ("error", "ignore"):
             raise SceneError(f"{self.class_name_short()}: parameter 'unsupported' must be 'error' or "
                              f"'ignore', got '{self.unsupported}'")
+        self._check_depth(props)
         self.shadows = bool(props.get("shadows", True))
         self.shadow_samples = int(props.get("shadow_samples", shadows.DEFAULT_SAMPLES))
         self.shadow_refine = int(props.get("shadow_refine", shadows.DEFAULT_REFINE))
@@ -45,6 +46,26 @@ class AnalyticBase(mi.SamplingIntegrator):
                              f"got {self.shadow_refine}")
         self._model = None
         self._occluders = None
+
+    def _check_depth(self, props) -> None:
+        """Path-tracer parameters of ``volpath`` scenes (Mitsuba's own put ``max_depth`` and
+        ``rr_depth`` into their ``$integrator`` block): what this integrator computes is what
+        ``volpath`` does with ``max_depth = 2``. That value, or none, is accepted; a deeper path
+        (``-1``, > 2: multiple scattering) is an unsupported feature (``unsupported="ignore"``
+        renders single scattering anyway), a shallower one is an error. ``rr_depth`` has no effect
+        (no random walk)."""
+        props.get("rr_depth", 5)
+        depth = int(props.get("max_depth", 2))
+        name = self.class_name_short()
+        if depth in (0, 1) or depth < -1:
+            raise SceneError(f"{name}: parameter 'max_depth' = {depth}: this integrator computes single "
+                             f"scattering and direct surface light, what volpath computes with max_depth=2; "
+                             f"it cannot leave them out (use volpath)")
+        if depth != 2 and self.unsupported != "ignore":
+            raise SceneError(f"{name}: parameter 'max_depth' = {depth} asks for multiple scattering, which "
+                             f"this integrator does not compute (it is volpath with max_depth=2): set "
+                             f"max_depth=2, or the integrator parameter unsupported=\"ignore\" to render "
+                             f"single scattering anyway")
 
     @classmethod
     def class_name_short(cls) -> str:

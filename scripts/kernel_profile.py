@@ -41,6 +41,8 @@ the difference to the full kernel:
 * ``far Bessel piece``: a slightly different image (more accurate, the README's degree table), every
   far half with its Bessel piece in v, also where the w rule takes a narrow forward lobe's far half whole
   (``dual.W_ONLY``);
+* ``far E1 again``: the same image to float32 rounding, the far w piece's exact end term evaluating a
+  real E1 at its low end where that is w_f, whose value J_e already has (``dual._s_low``);
 * ``float gathers``: the same image, the light loops reading each light's parameters (and its
   occluders' setup) with a gather per float32 value instead of packet gathers (``lanes.PACKED``);
 * ``ends traced``: the same image, a scene without shapes tracing its segments' end t as a value
@@ -116,7 +118,7 @@ def main(argv=None) -> int:
         # ... and the ratio region of the Bessel moments by the continued fraction (a division per step)
         ("Bessel by fractions", {"type": "airlight"}, [(angular, "MILLER_J_MAX_K", 0)]),
         ("no E1", {"type": "airlight"},
-         [(dual, "_endpoint_terms", lambda geo, hv, st, ih, reduced: dual._Ends(*([0.0 * geo.h] * 6)))]),
+         [(dual, "_endpoint_terms", lambda geo, hv, st, ih, reduced: dual._Ends(*([0.0 * geo.h] * 7)))]),
         ("no surface", {"type": "airlight"}, [(common, "surface_direct", lambda *r, **k: mi.Spectrum(0.0))]),
         # the same image, computed the way it was before the open-fog branches: every lane evaluates the
         # cancellation test, the rule and a bounded segment's end terms, and selects
@@ -138,6 +140,9 @@ def main(argv=None) -> int:
          [(angular, "_plain_weights", lambda x, K: angular._weights(angular.scaled_sph_bessel_i(x, K), K))]),
         # ... and every far half with its Bessel piece in v, even where the w rule takes it whole
         ("far Bessel piece", {"type": "airlight"}, [(dual, "W_ONLY", -1.0)]),
+        # ... and the far w piece's exact end term evaluating its own real E1 at w_f, not J_e's
+        ("far E1 again", {"type": "airlight"},
+         [(dual, "_s_low", lambda Hc, lo, v_lo, start, skip: dual._s1(Hc * v_lo))]),
         # ... and the light loops read each light's parameters with a gather per value, not packets
         ("float gathers", {"type": "airlight"}, [(lanes, "PACKED", False)]),
         # ... and a scene without shapes traces its segments' ends as values, not the literal inf

@@ -674,10 +674,18 @@ def _sum_pieces(piece, edges, nc, skip):
 
 
 def _loop_pieces(piece, edges, nc):
-    """:func:`_sum_pieces`' symbolic loop: the piece's ends picked from ``edges`` by a select chain."""
+    """:func:`_sum_pieces`' symbolic loop: the piece's ends picked from ``edges`` by a select chain.
+    Each lane runs from its first non-empty piece to its last (the edges are sorted, and clipped to
+    the ends, so the empty pieces lead or trail): its empty pieces cost no iteration at all, not
+    even the skipped ``if`` (hg_halo: 2 of 4 near-half pieces per lane)."""
     F = type(edges[0])
+    U = dr.uint32_array_t(F)
     n = len(edges) - 1
     width = max(dr.width(e) for e in edges)
+    k0, k1 = U(0), U(n)
+    for e in edges[1:-1]:
+        k0 += dr.select(e <= edges[0], U(1), U(0))
+        k1 -= dr.select(e >= edges[-1], U(1), U(0))
 
     def pick(k, xs):
         out = xs[0]
@@ -690,8 +698,8 @@ def _loop_pieces(piece, edges, nc):
         part = _maybe_empty(lambda lo, hi: piece(lo, hi, k == n - 1), lo, hi, nc, True)
         return k + 1, [a + b for a, b in zip(acc, part)]
 
-    state = (dr.zeros(dr.uint32_array_t(F), width), [dr.zeros(F, width) for _ in range(nc)])
-    return dr.while_loop(state, lambda k, acc: k < n, body, label="airlight residual pieces")[1]
+    state = (k0 + dr.zeros(U, width), [dr.zeros(F, width) for _ in range(nc)])
+    return dr.while_loop(state, lambda k, acc: k < k1, body, label="airlight residual pieces")[1]
 
 
 def _maybe_empty(piece, lo, hi, nc, skip):

@@ -65,6 +65,7 @@ import drjit as dr
 import numpy as np
 
 from mitsuba_airlight.core.geometry import Cosine, Geometry  # noqa: F401  (Cosine: part of the angular API)
+from mitsuba_airlight.core.special import _horner
 
 def miller_extra(K: int) -> int:
     """Depth beyond K of the backward continued fraction for the Bessel ratios: measured (against
@@ -248,13 +249,7 @@ def _plain_weights(x, K: int):
     c = series_coefficients(K, dr.type_v(type(x)) == dr.VarType.Float64)
 
     def series(x):
-        out = []
-        for row in c:
-            acc = type(x)(float(row[-1]))
-            for cm in row[-2::-1]:
-                acc = dr.fma(acc, x, float(cm))
-            out.append(acc)
-        return out
+        return [_horner(x, [float(cm) for cm in row]) for row in c]
 
     def moments(x):
         return _weights(scaled_sph_bessel_i(x, K), K)

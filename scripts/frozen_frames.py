@@ -9,13 +9,16 @@ Dr.Jit caches compiled kernels, but every ``mi.render`` traces the integrator's 
 its own (a frozen recording fails while other scenes are alive, see tools/frames.py), prints the
 median frame time of the ``floor`` integrator, of ``airlight`` through ``mi.render`` and of the same
 frames frozen (evaluated and synchronized, interleaved rounds after the first calls,
-``bench.frame_times``), and whether the frozen image equals the rendered one.
+``bench.frame_times``), whether the frozen image equals the rendered one, and the median time of
+``AnalyticBase.prepare_frame`` alone (a frozen frame's host work before its replay: the frame's
+host values read and checked, the occluders' geometry read again).
 """
 from __future__ import annotations
 
 import argparse
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -41,11 +44,19 @@ def one(path: str, res: int, rounds: int) -> None:
     b = np.array(mi.render(scene, integrator=integ, spp=1, seed=0))
     dr.sync_thread()
     t = {k: v["median_s"] for k, v in ft.items()}
+    prep = []                          # the host work of a frozen frame before its replay
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(20):
+            with integ.prepare_frame(scene):
+                pass
+        prep.append((time.perf_counter() - t0) / 20)
     how = "frozen" if frozen.frozen else f"not frozen ({frozen.unfrozen_because or 'per-light kernels'})"
     print(f"{Path(path).stem} {res}x{res}: floor {1e3 * t['floor']:.1f} ms, airlight {1e3 * t['airlight']:.1f} ms "
           f"({t['airlight'] / t['floor']:.2f}x floor), frames {1e3 * t['frozen']:.1f} ms "
           f"({t['frozen'] / t['floor']:.2f}x floor, {how}, {frozen.recordings} recordings); "
-          f"max |frozen - rendered| {float(np.abs(a - b).max()):g} of {float(np.abs(b).max()):g}", flush=True)
+          f"max |frozen - rendered| {float(np.abs(a - b).max()):g} of {float(np.abs(b).max()):g}; "
+          f"prepare_frame {1e3 * float(np.median(prep)):.2f} ms", flush=True)
 
 
 def main(argv=None) -> int:

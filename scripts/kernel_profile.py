@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Where an ``airlight`` frame's time goes, by disabling stages of the kernel one at a time.
 
-    python scripts/kernel_profile.py [SCENE] [--res 512] [--rounds 5]
+    python scripts/kernel_profile.py [SCENE] [--res 512] [--rounds 5] [--only VARIANT,...]
 
 Renders SCENE (default scenes/hg_halo.xml) at 1 spp with ``mi.render``, evaluated and synchronized
 (Dr.Jit launches LLVM kernels asynchronously), every variant once per round, ``--rounds`` interleaved
@@ -36,8 +36,13 @@ the difference to the full kernel:
 * ``ladder from the peak``: an HG peak's residual breakpoints at fixed multiples of the lobe width
   (``k eps``, graded from the peak rather than from the segment's end, as before issue 15's last
   session); a slightly different image (the same fit error bound, README degree table);
+* ``weights by Taylor``: the same image to float32 rounding, the series region's weights by their Taylor
+  series truncated at 10 terms (:func:`angular.taylor_truncated`) instead of the degree-6 Chebyshev
+  interpolants (:func:`angular.series_coefficients`);
+* ``closest point by e1_scaled``: the same image to float32 rounding, S(H(1+i)) at the closest point
+  by ``special.e1_scaled`` instead of ``special.e1_scaled_diagonal`` (region [A1]);
 * ``weights by moments``: the same image to float32 rounding, the product weights by the Bessel moments
-  at every x, not by their Taylor series where x <= ``angular.SERIES_X``;
+  at every x, not by their series where x <= ``angular.SERIES_X``;
 * ``far Bessel piece``: a slightly different image (more accurate, the README's degree table), every
   far half with its Bessel piece in v, also where the w rule takes a narrow forward lobe's far half whole
   (``dual.W_ONLY``);
@@ -86,6 +91,8 @@ def main(argv=None) -> int:
     ap.add_argument("scene", nargs="?", default="scenes/hg_halo.xml")
     ap.add_argument("--res", type=int, default=512)
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--only", default="",
+                    help="comma-separated variants to run (besides floor and full; default: all)")
     a = ap.parse_args(argv)
 
     import drjit as dr
@@ -136,6 +143,16 @@ def main(argv=None) -> int:
          [(dual, "_gauss_rule_v", lambda *a, loop=False, _f=dual._gauss_rule_v: _f(*a))]),
         ("ladder from the peak", {"type": "airlight"}, [(dual, "_peak_breakpoints", _ladder_from_peak)]),
         # ... and the product weights by the Bessel moments at every x (no series region)
+        # ... and the series region's weights by their truncated Taylor series (10 terms) instead of
+        # the degree-6 Chebyshev interpolants
+        ("weights by Taylor", {"type": "airlight"},
+         [(angular, "series_coefficients",
+           lambda K, double=False: angular.taylor_truncated(K, 2.0 ** (-55 if double else -26)))]),
+        # ... and S(H(1+i)) at the closest point by the general complex E1 (region [A]'s arctangent
+        # and complex Horner) instead of special.e1_scaled_diagonal's real polynomials
+        ("closest point by e1_scaled", {"type": "airlight"},
+         [(dual, "e1_scaled_diagonal",
+           lambda H: special.e1_scaled(dual._types(type(H))[1](H, H), right_half=True))]),
         ("weights by moments", {"type": "airlight"},
          [(angular, "_plain_weights", lambda x, K: angular._weights(angular.scaled_sph_bessel_i(x, K), K))]),
         # ... and every far half with its Bessel piece in v, even where the w rule takes it whole
@@ -151,6 +168,12 @@ def main(argv=None) -> int:
         ("no cone pre-test", {"type": "airlight"},
          [(scene_model.LightParams, "may_reach", lambda self, o, d, t_a, t_b: dr.full(mi.Bool, True, dr.width(o)))]),
     ]
+    if a.only:
+        keep = {"floor", "full"} | {v.strip() for v in a.only.split(",")}
+        unknown = keep - {name for name, _, _ in variants}
+        if unknown:
+            ap.error(f"--only: no variant {sorted(unknown)}")
+        variants = [v for v in variants if v[0] in keep]
     integs = {name: mi.load_dict(props) for name, props, _ in variants}
 
     def timed(name, patches):

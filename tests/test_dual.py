@@ -453,11 +453,11 @@ def test_ratio_region_division_free_vs_mpmath(K):
 
 @pytest.mark.parametrize("K", [0, 1, 2, 4, 6, 8, 9, 12, 16])
 def test_series_region_vs_mpmath(K):
-    """The product weights' series region (x <= SERIES_X): the truncated Taylor coefficients,
-    summed in float64, within 3e-8 of sum |W_j| of mpmath's A @ i~(x) (float32 kernels: the tail
-    bound 2^-26 x 2) and the float64 set within 1e-14; the float32 kernel's weights (the series by
+    """The product weights' series region (x <= SERIES_X): the float32 set's coefficients (degree-6
+    Chebyshev interpolants), summed in float64, within 3e-8 of sum |W_j| of mpmath's A @ i~(x) and
+    the float64 set (the Taylor series) within 1e-14; the float32 kernel's weights (the series by
     Horner under its symbolic if, the moments beyond, both regions in one array) within 3e-7 of
-    sum |W_j| (measured 5.1e-8 in the series region) on [0, 10]."""
+    sum |W_j| (measured 8.0e-8 in the series region, at K = 0: float32 rounding) on [0, 10]."""
     from drjit.llvm.ad import Float
     X = angular.SERIES_X
     xs = np.concatenate([[0.0, 1e-30, 1e-6, 1e-3], np.geomspace(1e-2, X, 30), np.geomspace(X * 1.001, 10.0, 10)])

@@ -534,3 +534,38 @@ def test_ad_at_the_pole_is_finite():
     t = _np_complex(dr.grad(w))
     assert np.all(np.isfinite(t)) and t[0] == 0
     np.testing.assert_allclose(t[1], complex(-mp.exp(-1e-3j) / mp.mpc(0, 1e-3)), rtol=1e-5)
+
+
+def test_diagonal_vs_mpmath():
+    """e1_scaled_diagonal(H) = S(H(1+i)): region [A1] (float32, H < sqrt 2 - 1) within 4e-7 of
+    mpmath (relative, complex value), the region beyond and float64 within the module's bounds; the
+    same values as e1_scaled(H + iH) to 4e-7 in float32 and 1e-14 in float64; H = 0 gives inf + 0j;
+    with derivatives tracked, those of e1_scaled (S' (1+i))."""
+    H = _f32(np.concatenate([[1e-30, 1e-20, 1e-8], np.geomspace(1e-6, sp.DIAGONAL_H, 400),
+                             [sp.DIAGONAL_H * (1 - 1e-7), sp.DIAGONAL_H * (1 + 1e-7)],
+                             np.geomspace(0.5, 1e6, 60)]))
+    ref = np.array([complex(mp.exp(mp.mpc(h, h)) * mp.e1(mp.mpc(h, h))) for h in H])
+    small = H < sp.DIAGONAL_H
+    for F, C, tol in ((Float, Complex2f, 4e-7), (Float64, Complex2f64, 1e-14)):
+        S = sp.e1_scaled_diagonal(F(H))
+        assert type(S) is C
+        got = np.asarray(S.real, dtype=float) + 1j * np.asarray(S.imag, dtype=float)
+        err = np.abs(got - ref) / np.abs(ref)
+        assert np.all(np.isfinite(got))
+        assert err[small].max() <= tol, (F, err[small].max())
+        assert err[~small].max() <= (5e-6 if F is Float else 1e-12), (F, err[~small].max())
+        G = sp.e1_scaled(C(F(H), F(H)), right_half=True)
+        gen = np.asarray(G.real, dtype=float) + 1j * np.asarray(G.imag, dtype=float)
+        assert np.max(np.abs(got - gen) / np.abs(ref)) <= tol
+        zero = sp.e1_scaled_diagonal(F(0.0))
+        assert math.isinf(float(zero.real[0])) and float(zero.imag[0]) == 0.0
+    h = Float(0.01, 0.3, 2.0)
+    dr.enable_grad(h)
+    S = sp.e1_scaled_diagonal(h)
+    dr.backward(S.real + S.imag)
+    z = [mp.mpc(float(x), float(x)) for x in (0.01, 0.3, 2.0)]
+    want = [float(((mp.exp(w) * mp.e1(w) - 1 / w) * mp.mpc(1, 1)).real +
+                  ((mp.exp(w) * mp.e1(w) - 1 / w) * mp.mpc(1, 1)).imag) for w in z]
+    assert np.allclose(np.asarray(dr.grad(h), dtype=float), want, rtol=1e-5)
+    with pytest.raises(TypeError, match="e1_scaled_diagonal"):
+        sp.e1_scaled_diagonal(Complex2f(1.0, 1.0))

@@ -24,17 +24,21 @@ reduction through monomials and a division by :math:`1+v^2`, whose coefficients 
 Regions of the weights (float32, checked against mpmath in the tests):
 
 * ``series`` (:math:`x \le` :data:`SERIES_X` = 0.5, thin media and short pieces: hg_halo's pieces have
-  x <= 0.34): the Taylor series :math:`W_j(x) = \sum_{m \le M} c_{jm} x^m`,
-  :math:`c_{jm} = (-1)^m/m! \int_{-1}^{1}(1+\tau)^m \ell_j(\tau)\,d\tau` (a 64-point Gauss rule in
-  float64, exact for these polynomials), by Horner, traced under a symbolic ``if`` in passes without
-  derivatives (SIMD packets of larger x take the moments below). M (:func:`series_coefficients`) makes
-  the tail bound :math:`\sum_{m > M} |c_{jm}| X^m` at most :math:`2^{-26}\sum_j w_j` (M = 10 for
-  K <= 6, 9 beyond; float64 kernels: :math:`2^{-55}`, M = 17). Max error in float32 5.1e-8 of
-  :math:`\sum_j |W_j|` for K <= 16 (the moments there: 1.0e-7), the truncation alone 1.5e-8
-  (``tests/test_dual.py::test_series_region_vs_mpmath``). No division and no exponential: 7 x 10
+  x <= 0.34): a polynomial :math:`W_j(x) \approx \sum_{m \le M} c_{jm} x^m` by Horner, traced under a
+  symbolic ``if`` in passes without derivatives (SIMD packets of larger x take the moments below).
+  In float32 each :math:`W_j` is its Chebyshev interpolant of degree M = 6 on :math:`[0, X]`
+  (:func:`series_coefficients`), fitted to the Taylor series
+  :math:`\sum_m t_{jm} x^m`, :math:`t_{jm} = (-1)^m/m! \int_{-1}^{1}(1+\tau)^m \ell_j(\tau)\,d\tau`
+  (:func:`_taylor_coefficients`, 60 terms): max absolute error 0.9e-9 … 4.8e-9 for K <= 16
+  (:math:`\sum_j w_j = 2`), below float32's rounding of the sum, where the truncated Taylor
+  series needed M = 10 (9 for K > 6) for its tail bound :math:`2^{-26}\sum_j w_j`; float64 kernels
+  keep the Taylor series to M = 17 (tail :math:`2^{-55}`). Max error in float32, Horner's rounding
+  (20001 points of [0, X] against the float64 Taylor series): 1.0e-7 of :math:`\sum_j |W_j|` at
+  K = 0, 2.9e-8 at K = 6, 1.3e-8 at K = 16 (the Taylor set: 8.1e-8, 2.9e-8, 1.3e-8; the moments:
+  1.0e-7) (``tests/test_dual.py::test_series_region_vs_mpmath``: 8.0e-8 on its grid). No division and no exponential: 7 x 6
   fma at K = 6, against the moments' 2 divisions, an exponential and about 120 operations
   (hg_halo at 512², every piece in this region: 0.5 ms of 15.3 ms of kernels,
-  ``scripts/kernel_profile.py`` variant ``weights by moments``).
+  ``scripts/kernel_profile.py`` variant ``weights by moments``, with the Taylor set).
 
 Regions for the moments :math:`\tilde\imath_k(x)`, :math:`k = 0..K`, elsewhere (float32, checked
 against mpmath in the tests):
@@ -217,12 +221,11 @@ SERIES_X = 0.5
 
 
 @functools.lru_cache(maxsize=None)
-def series_coefficients(K: int, double: bool = False) -> np.ndarray:
-    r"""``c[j, m]``, m = 0..M, of the ``series`` region: :math:`W_j(x) = \sum_m c_{jm} x^m` on
-    :math:`x \le` :data:`SERIES_X`, with M the first order whose tail bound
-    :math:`\max_j \sum_{m > M} |c_{jm}|\,X^m` is below :math:`2^{-26}` (``double``: :math:`2^{-55}`)
-    times :math:`\sum_j w_j = 2`. For m <= K + 1 the Gauss rule is exact and
-    :math:`c_{jm} = w_j (-(1+\tau_j))^m/m!`: the series is that of :math:`w_j e^{-x(1+\tau_j)}` up to
+def _taylor_coefficients(K: int, m_max: int = 60) -> np.ndarray:
+    r"""``t[j, m]``, m = 0..m_max: the Taylor coefficients of :math:`W_j(x)`,
+    :math:`t_{jm} = (-1)^m/m! \int_{-1}^{1}(1+\tau)^m \ell_j(\tau)\,d\tau` by a 64-point Gauss rule
+    in float64 (exact for these polynomials). For m <= K + 1 the (K+1)-point rule is exact too and
+    :math:`t_{jm} = w_j (-(1+\tau_j))^m/m!`: the series is that of :math:`w_j e^{-x(1+\tau_j)}` up to
     there."""
     tau, _ = gauss_legendre(K + 1)
     T, Wt = gauss_legendre(64)
@@ -231,15 +234,54 @@ def series_coefficients(K: int, double: bool = False) -> np.ndarray:
         for i in range(K + 1):
             if i != j:
                 ell[j] *= (T - tau[i]) / (tau[j] - tau[i])
-    m_max = 60
-    c = np.array([[(-1) ** m / math.factorial(m) * float((ell[j] * (1.0 + T) ** m) @ Wt)
-                   for m in range(m_max + 1)] for j in range(K + 1)])
-    tol = 2.0 * (2.0 ** -55 if double else 2.0 ** -26)
-    powers = SERIES_X ** np.arange(m_max + 1)
-    for M in range(m_max):
-        if np.max(np.sum(np.abs(c[:, M + 1:]) * powers[M + 1:], axis=1)) <= tol:
-            return c[:, :M + 1]
-    raise ValueError(f"series region: no order below {m_max} for K = {K}")
+    return np.array([[(-1) ** m / math.factorial(m) * float((ell[j] * (1.0 + T) ** m) @ Wt)
+                      for m in range(m_max + 1)] for j in range(K + 1)])
+
+
+def taylor_truncated(K: int, tol: float) -> np.ndarray:
+    r"""The Taylor series of the weights (:func:`_taylor_coefficients`) to the first order M whose tail
+    bound :math:`\max_j \sum_{m > M} |t_{jm}|\,X^m` is at most ``tol`` times :math:`\sum_j w_j = 2`
+    (the float32 set was this with ``tol`` = :math:`2^{-26}`: M = 10, 9 for K > 6)."""
+    t = _taylor_coefficients(K)
+    powers = SERIES_X ** np.arange(t.shape[1])
+    for M in range(t.shape[1] - 1):
+        if np.max(np.sum(np.abs(t[:, M + 1:]) * powers[M + 1:], axis=1)) <= 2.0 * tol:
+            return t[:, :M + 1]
+    raise ValueError(f"series region: no order below {t.shape[1] - 1} for K = {K}")
+
+
+#: the float32 set's approximation error bound, times sum_j w_j = 2: far below float32's rounding of
+#: the Horner sum (~3e-8 of sum |W_j|), so the set's error is that rounding
+SERIES_TOL32 = 2.0 ** -28
+
+
+@functools.lru_cache(maxsize=None)
+def series_coefficients(K: int, double: bool = False) -> np.ndarray:
+    r"""``c[j, m]``, m = 0..M, of the ``series`` region: :math:`W_j(x) \approx \sum_m c_{jm} x^m` on
+    :math:`0 \le x \le` :data:`SERIES_X`.
+
+    float32 kernels: each :math:`W_j` by its Chebyshev interpolant on :math:`[0, X]` (near-minimax),
+    as monomials, of the least degree M whose max error on a 4097-point grid is at most
+    :data:`SERIES_TOL32` times :math:`\sum_j w_j = 2`: M = 6 for every K <= 16 (the Taylor series
+    needed 10 terms for the same bound, 9 for K > 6). float64 kernels: the Taylor series itself,
+    truncated where its tail bound :math:`\max_j \sum_{m > M} |t_{jm}|\,X^m` is below
+    :math:`2^{-55} \cdot 2` (M = 17)."""
+    if double:
+        return taylor_truncated(K, 2.0 ** -55)
+    t = _taylor_coefficients(K)
+    P = np.polynomial
+    xs = np.linspace(0.0, SERIES_X, 4097)
+    exact = [P.polynomial.polyval(xs, row) for row in t]
+    for M in range(1, 20):
+        c = np.zeros((K + 1, M + 1))
+        for j, row in enumerate(t):
+            fit = P.Chebyshev.interpolate(lambda x, row=row: P.polynomial.polyval(x, row), M,
+                                          domain=[0.0, SERIES_X]).convert(kind=P.Polynomial).coef
+            c[j, :fit.size] = fit
+        err = max(np.max(np.abs(P.polynomial.polyval(xs, c[j]) - exact[j])) for j in range(K + 1))
+        if err <= 2.0 * SERIES_TOL32:
+            return c
+    raise ValueError(f"series region: no degree below 20 for K = {K}")
 
 
 def _plain_weights(x, K: int):

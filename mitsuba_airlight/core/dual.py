@@ -96,7 +96,7 @@ from mitsuba_airlight.core.geometry import (H_EPS, V_MAX, V_MIN, Geometry, _any_
                                             _ends, _types)
 from mitsuba_airlight.core.light import (DEFAULT_DEGREE, G_SPLIT, PEAK_RATIO, Angular, Cone,  # noqa: F401
                                          FitPlan, LightSpec, LitLight, hg_peak_width)
-from mitsuba_airlight.core.special import e1_scaled
+from mitsuba_airlight.core.special import e1_scaled, e1_scaled_diagonal
 
 #: optical range of the far-half Bessel piece: beyond it (e^{-X_RANGE} of the integrand) the
 #: Gauss rule in w takes over
@@ -565,7 +565,7 @@ def _endpoint_terms(geo, hv: _Halves, st, ih, reduced: bool) -> _Ends:
     _, C, _ = _types(F)
     Hc = dr.maximum(st * geo.h, H_VACUUM)
     S_a = _S(C, Hc, hv.v_a)
-    S_h = _S(C, Hc, F(1.0))
+    S_h = e1_scaled_diagonal(Hc)      # v = 1: S(H(1+i)), no arctangent (special.py region [A1])
 
     def bounded_end(geo, hv, Hc, S_h):
         """S(H(v_e + i)), s(H v_b), T(t_b): a bounded segment's end terms"""

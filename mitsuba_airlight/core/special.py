@@ -6,6 +6,8 @@ Functions
 ``e1_scaled(z)``  :math:`S(z)=e^{z}E_1(z)`, bounded, :math:`\approx 1/z` for large :math:`|z|`
                   (what the analytic fog renderer evaluates most)
 ``ei(z)``         exponential integral :math:`\mathrm{Ei}(z)`
+``e1_scaled_diagonal(H)``  :math:`S(H(1+i))` for real :math:`H \ge 0` (the dual formulation's
+                  closest point: the same value as ``e1_scaled``, cheaper where :math:`H` is small)
 
 Each accepts a Dr.Jit JIT array of the active backend (``drjit.llvm``/``drjit.llvm.ad``; the CUDA
 equivalents are handled the same way but untested): ``Float``/``Float64`` (real, e.g. ``mi.Float``,
@@ -62,6 +64,18 @@ entirely in one region evaluate only that region:
     pair).  :math:`E_1=e^{-z}S`.  Measured: 4.0e-7 / 4.2e-15.
     ``|z| > 1e9 / 1e60``: :math:`S=1/z` (the products of [B] would overflow).
 
+[A1] The diagonal :math:`z = H(1+i)`, :math:`H < (\sqrt2-1)` (= [A]'s ``u < 1``), float32
+    (``e1_scaled_diagonal``): :math:`z = \sqrt2 H e^{i\pi/4}`, so :math:`\ln z = \ln(\sqrt2 H) +
+    i\pi/4` needs no arctangent, and :math:`S = Q(H) - \ln H\, E(H)` with the entire functions
+    :math:`E = e^{z}` and :math:`Q = e^{z}(-\gamma - \ln\sqrt2 - i\pi/4 + \mathrm{Ein}(z))`, whose
+    real and imaginary parts are real functions of H: each by its degree-5 Chebyshev interpolant on
+    :math:`[0, \sqrt2 - 1]` (fitted by numpy to the Taylor series, whose coefficients are those of
+    :math:`e^z` and Ein at :math:`(1+i)^n`; approximation error at most 5.9e-8 absolute, degree 4:
+    1.9e-6): 4 x 5 fma and a logarithm, against [A]'s complex Horner, arctangent and three Taylor
+    polynomials. Measured: 1.9e-7, [A] on the same points 2.0e-7
+    (``tests/test_special.py::test_diagonal_vs_mpmath``; degree 4 gives 3.8e-6 and fails it). Elsewhere, in float64
+    and where derivatives are tracked it is ``e1_scaled(H + iH)``.
+
 Left half-plane (``Re z < 0``), masked ``dr.while_loop``\ s inside a ``dr.if_stmt``, skipped by
 packets without such lanes (slower; stated accuracy 1e-5 / 1e-12 for ``|z| <= 50``):
 
@@ -98,12 +112,14 @@ half-plane it loses ~``log10|z|`` digits for large ``|z|``).
 """
 from __future__ import annotations
 
+import functools
 import math
 import sys
 
 import drjit as dr
+import numpy as np
 
-__all__ = ["e1", "e1_scaled", "ei"]
+__all__ = ["e1", "e1_scaled", "e1_scaled_diagonal", "ei"]
 
 _EULER = 0.57721566490153286060651209008240243
 _PI = math.pi
@@ -767,3 +783,55 @@ def e1_scaled(z, right_half: bool = False):
 def ei(z):
     r"""Exponential integral :math:`\mathrm{Ei}(z)`; principal value on the positive real axis."""
     return _apply(z, "ei")
+
+
+#: region [A1]: H below this (u = (1 + sqrt 2) H < 1, region [A]'s float32 bound)
+DIAGONAL_H = math.sqrt(2.0) - 1.0
+
+
+@functools.lru_cache(maxsize=None)
+def _diagonal_coefficients(degree: int = 5) -> tuple:
+    """Region [A1]: monomial coefficients (low to high) of Re Q, Im Q, Re E, Im E on [0, DIAGONAL_H]
+    (Chebyshev interpolants of the Taylor series, 40 terms in complex float64)."""
+    n = 40
+    E = np.array([(1 + 1j) ** k / math.factorial(k) for k in range(n)])
+    b = np.array([complex(-_EULER - 0.5 * math.log(2.0), -0.25 * _PI)] +
+                 [(-1) ** (m - 1) * (1 + 1j) ** m / (m * math.factorial(m)) for m in range(1, n)])
+    Q = np.convolve(E, b)[:n]
+    P = np.polynomial
+    out = []
+    for series in (Q.real, Q.imag, E.real, E.imag):
+        c = P.Chebyshev.interpolate(lambda x, s=series: P.polynomial.polyval(x, s), degree,
+                                    domain=[0.0, DIAGONAL_H]).convert(kind=P.Polynomial).coef
+        out.append(tuple(float(v) for v in c))
+    return tuple(out)
+
+
+def _diagonal_series(H):
+    """[A1]: S(H(1+i)) = Q(H) - ln(H) E(H), H in (0, DIAGONAL_H)."""
+    qr, qi, er, ei_ = _diagonal_coefficients()
+    lnH = dr.log(H)
+    return (_horner(H, qr) - lnH * _horner(H, er), _horner(H, qi) - lnH * _horner(H, ei_))
+
+
+def e1_scaled_diagonal(H):
+    r""":math:`S(H(1+i)) = e^{z}E_1(z)` at :math:`z = H + iH`, for a real Dr.Jit array ``H >= 0``
+    (the dual formulation's closest point, where :math:`v = 1`): a complex array of ``H``'s
+    precision, the value of ``e1_scaled(H + iH)``. Region [A1] (module docstring) in float32 passes
+    without derivatives, under a symbolic ``if`` (SIMD packets with a lane at larger H evaluate
+    ``e1_scaled`` too); ``e1_scaled`` otherwise. ``H = 0``: ``inf + 0j``, as ``e1_scaled(0)``."""
+    kind, ctx = _classify(H, "e1_scaled_diagonal")
+    if kind != "real":
+        raise TypeError(_TYPE_MSG.format(fn="e1_scaled_diagonal", tp=f"{type(H).__module__}."
+                                         f"{type(H).__name__} (a real array is expected)"))
+    C = ctx.C
+    if ctx.double or (dr.is_diff_v(H) and dr.grad_enabled(H)):
+        return e1_scaled(C(H, H), right_half=True)
+
+    def general(H):
+        S = e1_scaled(C(H, H), right_half=True)
+        return S.real, S.imag
+
+    small = (H > 0.0) & (H < DIAGONAL_H)
+    r, i = dr.if_stmt((H,), small, _diagonal_series, general, label="e1_scaled diagonal")
+    return C(r, i)

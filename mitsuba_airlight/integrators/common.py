@@ -114,11 +114,16 @@ class AnalyticBase(mi.SamplingIntegrator):
         @contextlib.contextmanager
         def frame():
             model = self.model(scene)
-            with model.hold_host_values() as held:
-                self._gradients = tracks_gradients(traverse(scene))
-                self._refresh_occluders()
-                key = (held, tuple(self._occluder_key(lm) for lm in model.lights))
-                self._prepared = self.traces_without_host_reads(model)
+            with contextlib.ExitStack() as holding:
+                # each plugin traversed once while the host values are read (the street's 16 spots
+                # were traversed 4 times a frame); the scope ends before the frame is traced, so
+                # nothing made in it is kept, while the held values stay held until the frame ends
+                with one_render():
+                    held = holding.enter_context(model.hold_host_values())
+                    self._gradients = tracks_gradients(traverse(scene))
+                    self._refresh_occluders()
+                    key = (held, tuple(self._occluder_key(lm) for lm in model.lights))
+                    self._prepared = self.traces_without_host_reads(model)
                 try:
                     yield key if self._prepared else None
                 finally:

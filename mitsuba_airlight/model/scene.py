@@ -24,7 +24,7 @@ import numpy as np
 
 from mitsuba_airlight.core import angular
 from mitsuba_airlight.model.lanes import Packed, stacked
-from mitsuba_airlight.model.params import per_render, traverse
+from mitsuba_airlight.model.params import one_render, per_render, traverse
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
 from mitsuba_airlight.core.geometry import Geometry
@@ -726,15 +726,18 @@ class SceneModel:
             if _HELD is not None:       # (nested: a derivative pass of a prepared frame) held already
                 yield tuple(sorted((k, repr(v)) for k, v in _HELD.items()))
                 return
-            for obj in self.media + self.lights:
-                obj.validate()
-            _HELD = {}
             try:
-                for mm in self.media:
-                    mm.grey(), mm.grey_valued(), mm.isotropic, mm.hg_g()
-                for lm in self.lights:
-                    if lm.is_spot:
-                        lm.spot_angles()
+                # each plugin traversed once for all of these (a medium was traversed 3 times and
+                # its phase function 3 times a frame); the scope ends before the frame is traced
+                with one_render():
+                    for obj in self.media + self.lights:
+                        obj.validate()
+                    _HELD = {}
+                    for mm in self.media:
+                        mm.grey(), mm.grey_valued(), mm.isotropic, mm.hg_g()
+                    for lm in self.lights:
+                        if lm.is_spot:
+                            lm.spot_angles()
                 yield tuple(sorted((k, repr(v)) for k, v in _HELD.items()))
             finally:
                 _HELD = None

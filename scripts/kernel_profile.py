@@ -47,7 +47,8 @@ the difference to the full kernel:
   far half with its Bessel piece in v, also where the w rule takes a narrow forward lobe's far half whole
   (``dual.W_ONLY``);
 * ``far E1 again``: the same image to float32 rounding, the far w piece's exact end term evaluating a
-  real E1 at its low end where that is w_f, whose value J_e already has (``dual._s_low``);
+  real E1 and an exponential at its low end where that is w_f, whose values J_e already has
+  (``dual._low_end``);
 * ``float gathers``: the same image, the light loops reading each light's parameters (and its
   occluders' setup) with a gather per float32 value instead of packet gathers (``lanes.PACKED``);
 * ``ends traced``: the same image, a scene without shapes tracing its segments' end t as a value
@@ -159,7 +160,8 @@ def main(argv=None) -> int:
         ("far Bessel piece", {"type": "airlight"}, [(dual, "W_ONLY", -1.0)]),
         # ... and the far w piece's exact end term evaluating its own real E1 at w_f, not J_e's
         ("far E1 again", {"type": "airlight"},
-         [(dual, "_s_low", lambda Hc, lo, v_lo, start, skip: dual._s1(Hc * v_lo))]),
+         [(dual, "_low_end", lambda geo, st, Hc, lo, v_lo, start, skip:
+           (dual._s1(Hc * v_lo), dual._T_v(geo, st, v_lo)))]),
         # ... and the light loops read each light's parameters with a gather per value, not packets
         ("float gathers", {"type": "airlight"}, [(lanes, "PACKED", False)]),
         # ... and a scene without shapes traces its segments' ends as values, not the literal inf
@@ -196,19 +198,23 @@ def main(argv=None) -> int:
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     runs = {name: [] for name, _, _ in variants}
     for rnd in range(a.rounds + 1):
-        for name, _, patches in variants:
+        # each round starts one variant later (no variant always runs right after another)
+        shift = rnd % len(variants)
+        for name, _, patches in variants[shift:] + variants[:shift]:
             t = timed(name, patches)
             if rnd:
                 runs[name].append(t)
     dr.set_flag(dr.JitFlag.KernelHistory, False)
     out = {name: np.median(np.array(r), axis=0) for name, r in runs.items()}
+    fastest = {name: np.min(np.array(r)[:, 1]) for name, r in runs.items()}
     full = out["full"][0]
     print(f"{Path(a.scene).stem} {a.res}x{a.res}, 1 spp, median of {a.rounds} interleaved rounds "
-          f"(wall; kernel execution)")
+          f"(wall; kernel execution; the fastest round's kernel execution, which a shared machine's "
+          f"load inflates least)")
     for name, (t, k) in out.items():
         extra = "" if name in ("floor", "full") else f"   stage cost {1e3 * (full - t):+.1f} ms"
         print(f"  {name:20s} {1e3 * t:8.1f} ms  {t / out['floor'][0]:5.2f}x floor  kernels {1e3 * k:6.1f} ms"
-              f"{extra}")
+              f" (fastest {1e3 * fastest[name]:6.1f} ms){extra}")
     wall, exe = out["full"]
     print(f"  full frame: {1e3 * wall:.1f} ms wall, {1e3 * exe:.1f} ms in kernels, "
           f"{1e3 * (wall - exe):.1f} ms tracing and launching")

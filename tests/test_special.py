@@ -538,12 +538,13 @@ def test_ad_at_the_pole_is_finite():
 
 def test_diagonal_vs_mpmath():
     """e1_scaled_diagonal(H) = S(H(1+i)): region [A1] (float32, H < sqrt 2 - 1) within 4e-7 of
-    mpmath (relative, complex value), the region beyond and float64 within the module's bounds; the
+    mpmath (relative, complex value), the region beyond ([B], and 1/z past |z| = 1e9) and float64
+    within the module's bounds; the
     same values as e1_scaled(H + iH) to 4e-7 in float32 and 1e-14 in float64; H = 0 gives inf + 0j;
     with derivatives tracked, those of e1_scaled (S' (1+i))."""
     H = _f32(np.concatenate([[1e-30, 1e-20, 1e-8], np.geomspace(1e-6, sp.DIAGONAL_H, 400),
                              [sp.DIAGONAL_H * (1 - 1e-7), sp.DIAGONAL_H * (1 + 1e-7)],
-                             np.geomspace(0.5, 1e6, 60)]))
+                             np.geomspace(0.5, 1e6, 60), [1e8, 1e9, 2e9, 1e12, 1e30]]))
     ref = np.array([complex(mp.exp(mp.mpc(h, h)) * mp.e1(mp.mpc(h, h))) for h in H])
     small = H < sp.DIAGONAL_H
     for F, C, tol in ((Float, Complex2f, 4e-7), (Float64, Complex2f64, 1e-14)):

@@ -545,7 +545,7 @@ def _lines(geo, hv: _Halves, f: Angular, line_near, line_far, line_min, H_min, w
 class _Ends(NamedTuple):
     """The closed-form terms of one extinction channel: the seed's Delta I0, I1, J0, J1 (J1 with J_e),
     each already times 1/h, T(t_b), s(H v_b) for the far residual's exact end piece, and
-    s(H v_f), J_e's value where the far half starts."""
+    s(H v_f) and T_f, J_e's values where the far half starts."""
     dI0: object
     dI1: object
     dJ0: object
@@ -553,6 +553,7 @@ class _Ends(NamedTuple):
     T_b: object
     je_b: object
     je_f: object
+    T_f: object
 
 
 def _endpoint_terms(geo, hv: _Halves, st, ih, reduced: bool) -> _Ends:
@@ -592,7 +593,7 @@ def _endpoint_terms(geo, hv: _Halves, st, ih, reduced: bool) -> _Ends:
     dI1 = dr.select(near, T_a * (S_a.real * ih) - T_n * (S_n.real * ih), 0.0)
     dJ0 = dr.select(far, T_b * (S_e.imag * ih) - T_f * (S_f.imag * ih), 0.0)
     dJ1 = dr.select(far, T_b * ((je_b - S_e.real) * ih) - T_f * ((je_f - S_f.real) * ih), 0.0)
-    return _Ends(dI0, dI1, dJ0, dJ1, T_b, je_b, je_f)
+    return _Ends(dI0, dI1, dJ0, dJ1, T_b, je_b, je_f, T_f)
 
 
 def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
@@ -628,7 +629,7 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
                              hv.v_f, ln.v_top, nc, skip and w_only is not None)
         far_w = _residual_w(geo, st, H, f, K, ln.w_T, hv.w_b, bps_far,
                             lambda w, c: ln.s0[c] + ln.s1[c] * w, ln.R_b, e.T_b, e.je_b, nc, ih, skip,
-                            None if w_only is None else (hv.w_f, e.je_f))
+                            None if w_only is None else (hv.w_f, e.je_f, e.T_f))
         for c in (range(nc) if medium.grey else [gi]):
             lin = ln.r0[c] * e.dI0 + ln.r1[c] * e.dI1 + ln.s0[c] * e.dJ0 + ln.s1[c] * e.dJ1
             resid = dr.select(hv.has_near, near[c], 0.0) + dr.select(hv.has_far, far_v[c] + far_w[c], 0.0)
@@ -748,24 +749,30 @@ def _residual_w(geo, sigma_t, H, angular_fn, K, w_lo, w_hi, bps, line, R_b, T_b,
     lo = edges[-2]
     Hc = dr.maximum(H, H_VACUUM)
     v_lo = -1.0 / dr.minimum(lo, -V_MIN)
-    T_lo = _T_v(geo, sigma_t, v_lo)
-    B0 = T_b * ((w_hi + Hc * s_b) * ih) - T_lo * ((lo + Hc * _s_low(Hc, lo, v_lo, start, skip)) * ih)
+    s_lo, T_lo = _low_end(geo, sigma_t, Hc, lo, v_lo, start, skip)
+    B0 = T_b * ((w_hi + Hc * s_b) * ih) - T_lo * ((lo + Hc * s_lo) * ih)
     return [o + dr.select(w_hi > lo, r * B0, 0.0) for o, r in zip(out, R_b)]
 
 
-def _s_low(Hc, lo, v_lo, start, skip):
-    """s(H v_lo) at the low end of the far residual's last w piece: ``start`` = (w_f, s(H v_f)), J_e's
-    value where the far half starts, serves lanes whose piece starts there (a far half that the w
-    rule takes whole, :data:`W_ONLY`: the w piece begins at w_T = w_f bit for bit); the others
-    evaluate one more real E1, under a symbolic ``if`` where ``skip`` (hg_halo, every lane served:
-    that E1 was 0.8 ms of its 14.6 ms of kernels at 512², an ad-hoc timing with it removed)."""
+def _low_end(geo, sigma_t, Hc, lo, v_lo, start, skip):
+    """(s(H v_lo), T(v_lo)) at the low end of the far residual's last w piece: ``start`` =
+    (w_f, s(H v_f), T_f), J_e's values where the far half starts, serves lanes whose piece starts
+    there (a far half that the w rule takes whole, :data:`W_ONLY`: the w piece begins at w_T = w_f
+    bit for bit, where v_lo = -1/w_f is v_f to rounding); the others evaluate one
+    more real E1 and exponential, under a symbolic ``if`` where ``skip`` (hg_halo, every lane
+    served: that E1 was 0.8 ms of its 14.6 ms of kernels at 512², an ad-hoc timing with it
+    removed)."""
+    def evaluate(Hc, v, s, T):
+        return _s1(Hc * v), _T_v(geo, sigma_t, v)
+
     if start is None:
-        return _s1(Hc * v_lo)
-    w_f, s_f = start
+        return evaluate(Hc, v_lo, None, None)
+    w_f, s_f, T_f = start
     other = lo != w_f
     if skip:
-        return dr.if_stmt((Hc, v_lo, s_f), other, lambda Hc, v, s: _s1(Hc * v), lambda Hc, v, s: s)
-    return dr.select(other, _s1(Hc * v_lo), s_f)
+        return dr.if_stmt((Hc, v_lo, s_f, T_f), other, evaluate, lambda Hc, v, s, T: (s, T))
+    s_o, T_o = evaluate(Hc, v_lo, s_f, T_f)
+    return dr.select(other, s_o, s_f), dr.select(other, T_o, T_f)
 
 
 def _piece_w(geo, sigma_t, angular_fn, K, lo, hi, line, R_end, nc, ih):

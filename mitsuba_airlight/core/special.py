@@ -817,9 +817,9 @@ def _diagonal_series(H):
 def e1_scaled_diagonal(H):
     r""":math:`S(H(1+i)) = e^{z}E_1(z)` at :math:`z = H + iH`, for a real Dr.Jit array ``H >= 0``
     (the dual formulation's closest point, where :math:`v = 1`): a complex array of ``H``'s
-    precision, the value of ``e1_scaled(H + iH)``. Region [A1] (module docstring) in float32 passes
-    without derivatives, under a symbolic ``if`` (SIMD packets with a lane at larger H evaluate
-    ``e1_scaled`` too); ``e1_scaled`` otherwise. ``H = 0``: ``inf + 0j``, as ``e1_scaled(0)``."""
+    precision, the value of ``e1_scaled(H + iH)``. In float32 passes without derivatives: region [A1]
+    (module docstring) or [B], under one symbolic ``if`` (SIMD packets with lanes on both sides
+    evaluate both); ``e1_scaled`` otherwise. ``H = 0``: ``inf + 0j``, as ``e1_scaled(0)``."""
     kind, ctx = _classify(H, "e1_scaled_diagonal")
     if kind != "real":
         raise TypeError(_TYPE_MSG.format(fn="e1_scaled_diagonal", tp=f"{type(H).__module__}."
@@ -827,11 +827,9 @@ def e1_scaled_diagonal(H):
     C = ctx.C
     if ctx.double or (dr.is_diff_v(H) and dr.grad_enabled(H)):
         return e1_scaled(C(H, H), right_half=True)
-
-    def general(H):
-        S = e1_scaled(C(H, H), right_half=True)
-        return S.real, S.imag
-
-    small = (H > 0.0) & (H < DIAGONAL_H)
-    r, i = dr.if_stmt((H,), small, _diagonal_series, general, label="e1_scaled diagonal")
-    return C(r, i)
+    # beyond [A1], u = (1 + sqrt 2) H >= 1: region [B] (no region test of its own); |z| huge: 1/z
+    r, i = dr.if_stmt((H,), H < DIAGONAL_H, _diagonal_series,
+                      lambda H: _rhp_rational(H, H, True, ctx), label="e1_scaled diagonal")
+    huge, inv = H > ctx.P.huge, 0.5 / H
+    zero = H == 0.0
+    return C(dr.select(zero, dr.inf, dr.select(huge, inv, r)), dr.select(zero, 0.0, dr.select(huge, -inv, i)))

@@ -13,7 +13,10 @@ execution time (Dr.Jit's kernel history, no tracing) is reported as median and m
   ``angular.product_weights`` with the degree-6 Chebyshev set (shipped), with the Taylor series
   truncated at 10 terms (``angular.taylor_truncated``, before), and by the Bessel moments;
 * S(H(1+i)), the closest point's E1: ``special.e1_scaled_diagonal`` (shipped) against
-  ``special.e1_scaled(H + iH)`` (before), for H in (0, 0.4) (region [A1]) and in (0.5, 4.5) ([B]).
+  ``special.e1_scaled(H + iH)`` (before), for H in (0, 0.4) (region [A1]) and in (0.5, 4.5) ([B]);
+* the real s(x) = e^x E1(x) (J_e's terms): its regions [A] and [B] under a symbolic ``if``
+  (shipped, ``special.BRANCH_ON_REGION``) against both evaluated in every lane and selected (as
+  before; the region [A] formula itself is the shipped one in both).
 """
 from __future__ import annotations
 
@@ -61,13 +64,26 @@ def main(argv=None) -> int:
     def general(x):
         return special.e1_scaled(Complex2f(x, x), right_half=True)
 
+    def real_s(branch):
+        def run(x):
+            saved, special.BRANCH_ON_REGION = special.BRANCH_ON_REGION, branch
+            try:
+                return special.e1_scaled(x, right_half=True)
+            finally:
+                special.BRANCH_ON_REGION = saved
+        return run
+
     cases = [("weights, Chebyshev degree 6", weights(shipped), 0.0, 0.4),
              ("weights, Taylor 10 terms", weights(taylor), 0.0, 0.4),
              ("weights, Bessel moments", moments, 0.0, 0.4),
              ("S(H(1+i)) diagonal, H < 0.4", diagonal, 0.0, 0.4),
              ("S(H(1+i)) e1_scaled, H < 0.4", general, 0.0, 0.4),
              ("S(H(1+i)) diagonal, H > 0.5", diagonal, 0.5, 4.5),
-             ("S(H(1+i)) e1_scaled, H > 0.5", general, 0.5, 4.5)]
+             ("S(H(1+i)) e1_scaled, H > 0.5", general, 0.5, 4.5),
+             ("real s(x), region if, x < 0.4", real_s(True), 0.0, 0.4),
+             ("real s(x), select, x < 0.4", real_s(False), 0.0, 0.4),
+             ("real s(x), region if, x > 0.5", real_s(True), 0.5, 4.5),
+             ("real s(x), select, x > 0.5", real_s(False), 0.5, 4.5)]
     times = {name: [] for name, *_ in cases}
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     for rnd in range(a.rounds + 1):

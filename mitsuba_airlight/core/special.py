@@ -87,7 +87,11 @@ packets without such lanes (slower; stated accuracy 1e-5 / 1e-12 for ``|z| <= 50
     stopped at its smallest term (error < :math:`e^{-|z|}`), plus the Stokes term
     :math:`-i\pi e^{z}`.  Measured: 3e-7 / 4e-16.
 
-Real arguments use the same regions in real arithmetic ([A] for ``x < C/2``, [B] above).
+Real arguments use the same regions in real arithmetic ([A] for ``x < C/2``, [B] above), also
+under ``dr.if_stmt`` with :data:`BRANCH_ON_REGION`.  The float32 ``e1_scaled`` in [A] is
+:math:`s(x) = Q(x) - \ln x\,e^{x}` with :math:`Q = e^{x}(-\gamma + \mathrm{Ein}(x))`, both entire, each
+its degree-6 Chebyshev interpolant on :math:`[0, 1/2]` (as in [A1] below; approximation error 5.2e-10
+absolute): no exponential, two 6-term Horner sums.
 Real Ei(x), x > 0 (``ei``, and ``e1`` for x < 0):
 
 [F] ``x <= 2``: :math:`\mathrm{Ei}(x)=\ln(x/x_0)+(x-x_0)Q(x-x_0)` around the zero
@@ -520,8 +524,9 @@ def _rhp_rational(x, y, scaled, ctx):
     return _exp_mul(-1.0, x, y, s_r, s_i, ctx)
 
 
-#: Evaluate the right-half-plane regions [A] and [B] under ``dr.if_stmt`` instead of computing
-#: both in every lane and selecting.  A SIMD packet whose lanes all lie in one region then evaluates
+#: Evaluate the right-half-plane regions [A] and [B] (complex and real) under ``dr.if_stmt`` instead
+#: of computing both in every lane and selecting (real s(x), ``scripts/stage_bench.py``: 3.2x faster
+#: for x in [B], 1.2x in [A]).  A SIMD packet whose lanes all lie in one region then evaluates
 #: only that region: ~1.3-1.5x faster for coherent inputs (e.g. image-ordered rays), ~15% slower
 #: for incoherent ones (random order, where every packet needs both).  Read at trace time.
 BRANCH_ON_REGION = True
@@ -638,20 +643,29 @@ def _real_e1_core(x, scaled, ctx):
     """E_1(x) (scaled: e^x E_1(x)), real x; principal-value real part for x < 0."""
     P = ctx.P
     ax = dr.abs(x)
-    lnx = _log_pos(ax, ctx)
-    ein = ax * _horner(ax, P.ein)
-    e_ser = (ein - lnx) - _EULER
-    s = None
-    for p, q, alpha, beta in P.pf_pairs:                  # [B] in pairs, as in _pf_scaled
-        t = dr.fma(alpha, ax, beta) / ((ax + p) * (ax + q))
-        s = t if s is None else s + t
-    for p, a in P.pf_single:
-        s = s + a / (ax + p)
+
+    def series(ax):                                       # [A]
+        lnx = _log_pos(ax, ctx)
+        if scaled and not ctx.double:   # Q(x) - ln(x) e^x: no exponential (module docstring)
+            qr, _, er, _ = _ray_coefficients(1.0, 0.5 * P.c, 6)
+            return _horner(ax, qr) - lnx * _horner(ax, er)
+        e_ser = (ax * _horner(ax, P.ein) - lnx) - _EULER
+        return dr.exp(ax) * e_ser if scaled else e_ser
+
+    def rational(ax):                                     # [B] in pairs, as in _pf_scaled
+        s = None
+        for p, q, alpha, beta in P.pf_pairs:
+            t = dr.fma(alpha, ax, beta) / ((ax + p) * (ax + q))
+            s = t if s is None else s + t
+        for p, a in P.pf_single:
+            s = s + a / (ax + p)
+        return s if scaled else dr.exp(-ax) * s
+
     ser = ax + ax < P.c
-    if scaled:
-        pos = dr.select(ser, dr.exp(ax) * e_ser, s)
+    if BRANCH_ON_REGION:    # (SIMD packets in one region evaluate it alone: 3.2x faster in [B])
+        pos = dr.if_stmt((ax,), ser, series, rational, label="e1 real region")
     else:
-        pos = dr.select(ser, e_ser, dr.exp(-ax) * s)
+        pos = dr.select(ser, series(ax), rational(ax))
     if ctx.right_half:
         out = pos
     else:
@@ -790,26 +804,28 @@ DIAGONAL_H = math.sqrt(2.0) - 1.0
 
 
 @functools.lru_cache(maxsize=None)
-def _diagonal_coefficients(degree: int = 5) -> tuple:
-    """Region [A1]: monomial coefficients (low to high) of Re Q, Im Q, Re E, Im E on [0, DIAGONAL_H]
-    (Chebyshev interpolants of the Taylor series, 40 terms in complex float64)."""
+def _ray_coefficients(omega: complex, x_max: float, degree: int) -> tuple:
+    """Regions [A1] and the real [A] in float32: S(omega x) = Q(x) - ln(x) E(x) on [0, x_max], with
+    E = e^{omega x} and Q = e^{omega x} (-gamma - ln omega + Ein(omega x)) entire: the monomial
+    coefficients (low to high) of Re Q, Im Q, Re E, Im E, each the Chebyshev interpolant of the
+    Taylor series (40 terms in complex float64; Ein's are (-1)^(m-1) omega^m / (m m!))."""
     n = 40
-    E = np.array([(1 + 1j) ** k / math.factorial(k) for k in range(n)])
-    b = np.array([complex(-_EULER - 0.5 * math.log(2.0), -0.25 * _PI)] +
-                 [(-1) ** (m - 1) * (1 + 1j) ** m / (m * math.factorial(m)) for m in range(1, n)])
+    E = np.array([omega ** k / math.factorial(k) for k in range(n)])
+    b = np.array([-_EULER - np.log(complex(omega))] +
+                 [(-1) ** (m - 1) * omega ** m / (m * math.factorial(m)) for m in range(1, n)])
     Q = np.convolve(E, b)[:n]
     P = np.polynomial
     out = []
     for series in (Q.real, Q.imag, E.real, E.imag):
         c = P.Chebyshev.interpolate(lambda x, s=series: P.polynomial.polyval(x, s), degree,
-                                    domain=[0.0, DIAGONAL_H]).convert(kind=P.Polynomial).coef
+                                    domain=[0.0, x_max]).convert(kind=P.Polynomial).coef
         out.append(tuple(float(v) for v in c))
     return tuple(out)
 
 
 def _diagonal_series(H):
     """[A1]: S(H(1+i)) = Q(H) - ln(H) E(H), H in (0, DIAGONAL_H)."""
-    qr, qi, er, ei_ = _diagonal_coefficients()
+    qr, qi, er, ei_ = _ray_coefficients(1 + 1j, DIAGONAL_H, 5)
     lnH = dr.log(H)
     return (_horner(H, qr) - lnH * _horner(H, er), _horner(H, qi) - lnH * _horner(H, ei_))
 

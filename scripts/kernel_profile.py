@@ -126,7 +126,7 @@ def main(argv=None) -> int:
         # ... and the ratio region of the Bessel moments by the continued fraction (a division per step)
         ("Bessel by fractions", {"type": "airlight"}, [(angular, "MILLER_J_MAX_K", 0)]),
         ("no E1", {"type": "airlight"},
-         [(dual, "_endpoint_terms", lambda geo, hv, st, ih, reduced: dual._Ends(*([0.0 * geo.h] * 7)))]),
+         [(dual, "_endpoint_terms", lambda geo, hv, st, ih, reduced: dual._Ends(*([0.0 * geo.h] * len(dual._Ends._fields))))]),
         ("no surface", {"type": "airlight"}, [(common, "surface_direct", lambda *r, **k: mi.Spectrum(0.0))]),
         # the same image, computed the way it was before the open-fog branches: every lane evaluates the
         # cancellation test, the rule and a bounded segment's end terms, and selects

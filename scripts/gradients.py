@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Cost of differentiating an ``airlight`` render through ``mi.render(scene, params)``.
 
-    python scripts/gradients.py [SCENE] [--res 256] [--spp 1] [--repeats 5] [-o out/gradients] [--force]
+    python scripts/gradients.py [SCENE] [--res 256x256] [--spp 1] [--repeats 5] [-o out/gradients] [--force]
 
 Measures (medians of ``--repeats`` rounds after one compiling warm-up call each, reported apart;
 the phases are interleaved round by round and every ratio is the median of the per-round ratios to

@@ -73,8 +73,8 @@ entirely in one region evaluate only that region:
     :math:`e^z` and Ein at :math:`(1+i)^n`; approximation error at most 5.9e-8 absolute, degree 4:
     1.9e-6): 4 x 5 fma and a logarithm, against [A]'s complex Horner, arctangent and three Taylor
     polynomials. Measured: 1.9e-7, [A] on the same points 2.0e-7
-    (``tests/test_special.py::test_diagonal_vs_mpmath``; degree 4 gives 3.8e-6 and fails it). Elsewhere, in float64
-    and where derivatives are tracked it is ``e1_scaled(H + iH)``.
+    (``tests/test_special.py::test_diagonal_vs_mpmath``; degree 4 gives 3.8e-6 and fails it).
+    Derivatives attached as :math:`dS/dH = (1+i)S - 1/H`; in float64 it is ``e1_scaled(H + iH)``.
 
 Left half-plane (``Re z < 0``), masked ``dr.while_loop``\ s inside a ``dr.if_stmt``, skipped by
 packets without such lanes (slower; stated accuracy 1e-5 / 1e-12 for ``|z| <= 50``):
@@ -833,16 +833,26 @@ def _diagonal_series(H):
 def e1_scaled_diagonal(H):
     r""":math:`S(H(1+i)) = e^{z}E_1(z)` at :math:`z = H + iH`, for a real Dr.Jit array ``H >= 0``
     (the dual formulation's closest point, where :math:`v = 1`): a complex array of ``H``'s
-    precision, the value of ``e1_scaled(H + iH)``. In float32 passes without derivatives: region [A1]
-    (module docstring) or [B], under one symbolic ``if`` (SIMD packets with lanes on both sides
-    evaluate both); ``e1_scaled`` otherwise. ``H = 0``: ``inf + 0j``, as ``e1_scaled(0)``."""
+    precision, the value of ``e1_scaled(H + iH)``. In float32: region [A1] (module docstring) or
+    [B], under one symbolic ``if`` (SIMD packets with lanes on both sides evaluate both), and where
+    ``H`` tracks derivatives that value with :math:`dS/dH = (1+i)S - 1/H` attached; float64:
+    ``e1_scaled``. ``H = 0``: ``inf + 0j``, as ``e1_scaled(0)``."""
     kind, ctx = _classify(H, "e1_scaled_diagonal")
     if kind != "real":
         raise TypeError(_TYPE_MSG.format(fn="e1_scaled_diagonal", tp=f"{type(H).__module__}."
                                          f"{type(H).__name__} (a real array is expected)"))
     C = ctx.C
-    if ctx.double or (dr.is_diff_v(H) and dr.grad_enabled(H)):
+    if ctx.double:
         return e1_scaled(C(H, H), right_half=True)
+    if dr.is_diff_v(H) and dr.grad_enabled(H):
+        # S(H0) + S'(H0) (H - H0), dS/dH = (1+i) (S - 1/z) = (1+i) S - 1/H (0 where not finite:
+        # H0 = 0), as _linearized attaches e1_scaled's
+        H0 = dr.detach(H)
+        S0 = e1_scaled_diagonal(H0)
+        d_r, d_i = S0.real - S0.imag - 1.0 / H0, S0.real + S0.imag
+        ok = dr.isfinite(d_r) & dr.isfinite(d_i)
+        dH = H - H0
+        return C(dr.fma(dr.select(ok, d_r, 0.0), dH, S0.real), dr.fma(dr.select(ok, d_i, 0.0), dH, S0.imag))
     # beyond [A1], u = (1 + sqrt 2) H >= 1: region [B] (no region test of its own); |z| huge: 1/z
     r, i = dr.if_stmt((H,), H < DIAGONAL_H, _diagonal_series,
                       lambda H: _rhp_rational(H, H, True, ctx), label="e1_scaled diagonal")

@@ -158,3 +158,39 @@ def scenes_traced_with_host_reads_fall_back_to_render():
     img = np.array(frames(0))
     assert not frames.frozen and frames.recordings == 0
     assert _close(img, _plain(scene, integ, 0))
+
+
+def test_prepare_frame_traverses_each_plugin_once():
+    """``AnalyticBase.prepare_frame`` (a frozen frame's host work) traverses each plugin at most once
+    (the street's 16 spots were traversed up to four times a frame: validation, the held reads, the
+    cones, the occluders' share), and the traversals it shares are not kept past it: an unchanged
+    scene gives the same recording key, a spot's cutoff angle changed between two frames (a held
+    host value) a new one."""
+    fresh("prepare_frame_traverses_each_plugin_once")
+
+
+def prepare_frame_traverses_each_plugin_once():
+    from collections import Counter
+    from mitsuba_airlight.model import params as model_params
+    scene = mi.load_file(str(SCENES / "street.xml"), res_x=16, res_y=16, spp=1)
+    integ = scene.integrator()
+    mi.render(scene, spp=1)
+    real, seen = model_params.mi.traverse, Counter()
+
+    def counting(plugin):
+        seen[id(plugin)] += 1
+        return real(plugin)
+    model_params.mi.traverse = counting
+    try:
+        with integ.prepare_frame(scene) as key:
+            assert key is not None
+    finally:
+        model_params.mi.traverse = real
+    assert seen and max(seen.values()) == 1, sorted(seen.values())[-5:]
+    with integ.prepare_frame(scene) as again:
+        assert again == key                       # nothing changed: the same recording key
+    p = mi.traverse(scene)
+    p["lamp_l0.cutoff_angle"] = p["lamp_l0.cutoff_angle"] * 0.9
+    p.update()
+    with integ.prepare_frame(scene) as changed:
+        assert changed is not None and changed != key     # the held spot angles read afresh

@@ -90,7 +90,7 @@ packets without such lanes (slower; stated accuracy 1e-5 / 1e-12 for ``|z| <= 50
 Real arguments use the same regions in real arithmetic ([A] for ``x < C/2``, [B] above), also
 under ``dr.if_stmt`` with :data:`BRANCH_ON_REGION`.  The float32 ``e1_scaled`` in [A] is
 :math:`s(x) = Q(x) - \ln x\,e^{x}` with :math:`Q = e^{x}(-\gamma + \mathrm{Ein}(x))`, both entire, each
-its degree-6 Chebyshev interpolant on :math:`[0, 1/2]` (as in [A1] below; approximation error 5.2e-10
+its degree-6 Chebyshev interpolant on :math:`[0, 1/2]` (as in [A1] above; approximation error 5.2e-10
 absolute): no exponential, two 6-term Horner sums.
 Real Ei(x), x > 0 (``ei``, and ``e1`` for x < 0):
 

@@ -541,7 +541,8 @@ def test_diagonal_vs_mpmath():
     mpmath (relative, complex value), the region beyond ([B], and 1/z past |z| = 1e9) and float64
     within the module's bounds; the
     same values as e1_scaled(H + iH) to 4e-7 in float32 and 1e-14 in float64; H = 0 gives inf + 0j;
-    with derivatives tracked, those of e1_scaled (S' (1+i))."""
+    with derivatives tracked, those of e1_scaled (S' (1+i)), to 1e-5 also at H = 1e5 (S - 1/z
+    there cancels: 1.8e-2 off)."""
     H = _f32(np.concatenate([[1e-30, 1e-20, 1e-8], np.geomspace(1e-6, sp.DIAGONAL_H, 400),
                              [sp.DIAGONAL_H * (1 - 1e-7), sp.DIAGONAL_H * (1 + 1e-7)],
                              np.geomspace(0.5, 1e6, 60), [1e8, 1e9, 2e9, 1e12, 1e30]]))
@@ -560,13 +561,13 @@ def test_diagonal_vs_mpmath():
         assert np.max(np.abs(got - gen) / np.abs(ref)) <= tol
         zero = sp.e1_scaled_diagonal(F(0.0))
         assert math.isinf(float(zero.real[0])) and float(zero.imag[0]) == 0.0
-    h = Float(0.01, 0.3, 2.0)
-    dr.enable_grad(h)
-    S = sp.e1_scaled_diagonal(h)
-    dr.backward(S.real + S.imag)
-    z = [mp.mpc(float(x), float(x)) for x in (0.01, 0.3, 2.0)]
-    want = [float(((mp.exp(w) * mp.e1(w) - 1 / w) * mp.mpc(1, 1)).real +
-                  ((mp.exp(w) * mp.e1(w) - 1 / w) * mp.mpc(1, 1)).imag) for w in z]
-    assert np.allclose(np.asarray(dr.grad(h), dtype=float), want, rtol=1e-5)
+    hs = (0.01, 0.3, 2.0, 1e3, 1e5)       # large H: S' from [B]'s own form, not S - 1/z (cancels)
+    dS = [(mp.exp(w) * mp.e1(w) - 1 / w) * mp.mpc(1, 1) for w in (mp.mpc(x, x) for x in hs)]
+    for part in ("real", "imag"):               # each part alone (their sum cancels at large H)
+        h = Float(hs)
+        dr.enable_grad(h)
+        dr.backward(getattr(sp.e1_scaled_diagonal(h), part))
+        want = [float(getattr(d, part)) for d in dS]
+        assert np.allclose(np.asarray(dr.grad(h), dtype=float), want, rtol=1e-5, atol=0.0), part
     with pytest.raises(TypeError, match="e1_scaled_diagonal"):
         sp.e1_scaled_diagonal(Complex2f(1.0, 1.0))

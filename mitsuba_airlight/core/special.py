@@ -74,7 +74,8 @@ entirely in one region evaluate only that region:
     1.9e-6): 4 x 5 fma and a logarithm, against [A]'s complex Horner, arctangent and three Taylor
     polynomials. Measured: 1.9e-7, [A] on the same points 2.0e-7
     (``tests/test_special.py::test_diagonal_vs_mpmath``; degree 4 gives 3.8e-6 and fails it).
-    Derivatives attached as :math:`dS/dH = (1+i)S - 1/H`; in float64 it is ``e1_scaled(H + iH)``.
+    Derivatives attached as ``e1_scaled``'s (:func:`_linearized`, :math:`dz = (1+i)\,dH`); in
+    float64 it is ``e1_scaled(H + iH)``.
 
 Left half-plane (``Re z < 0``), masked ``dr.while_loop``\ s inside a ``dr.if_stmt``, skipped by
 packets without such lanes (slower; stated accuracy 1e-5 / 1e-12 for ``|z| <= 50``):
@@ -747,15 +748,16 @@ def _exp_mul_signed(sgn, x, y, ar, ai, ctx):
     return half * (half * pr), half * (half * pi)
 
 
-def _linearized(z, fn, kind, ctx):
+def _linearized(z, fn, kind, ctx, value=None):
     """f(z) with its derivative attached: f(z0) + f'(z0) (z - z0), z0 = detach(z), zero in value and
     exact in the first derivative, so AD never sees the regions' iterations, only this one product
     (forward and reverse mode alike, in Dr.Jit's complex convention, as its own z*z). Not a
     ``drjit.CustomOp``: one traversed forward (a grey sigma_t's tangent, ``dual._linearized``) and then
     again crashed Dr.Jit 1.5, and every traversal called back into Python. A non-finite f'(z0) (only
-    at the poles, z -> 0) is taken as 0: the value stays f(z0), never NaN."""
+    at the poles, z -> 0) is taken as 0: the value stays f(z0), never NaN. ``value``: f(z0) where
+    the caller has it (``e1_scaled_diagonal``'s own regions), else evaluated here."""
     z0 = dr.detach(z)
-    out = _evaluate(z0, fn, kind, ctx)
+    out = _evaluate(z0, fn, kind, ctx) if value is None else value
     d = _derivative(z0, out, fn, kind, ctx)
     if kind == "complex":
         ok = dr.isfinite(d.real) & dr.isfinite(d.imag)
@@ -835,8 +837,8 @@ def e1_scaled_diagonal(H):
     (the dual formulation's closest point, where :math:`v = 1`): a complex array of ``H``'s
     precision, the value of ``e1_scaled(H + iH)``. In float32: region [A1] (module docstring) or
     [B], under one symbolic ``if`` (SIMD packets with lanes on both sides evaluate both), and where
-    ``H`` tracks derivatives that value with :math:`dS/dH = (1+i)S - 1/H` attached; float64:
-    ``e1_scaled``. ``H = 0``: ``inf + 0j``, as ``e1_scaled(0)``."""
+    ``H`` tracks derivatives that value with ``e1_scaled``'s derivative attached
+    (:math:`dS/dH = (1+i)S'(z)`); float64: ``e1_scaled``. ``H = 0``: ``inf + 0j``, as ``e1_scaled(0)``."""
     kind, ctx = _classify(H, "e1_scaled_diagonal")
     if kind != "real":
         raise TypeError(_TYPE_MSG.format(fn="e1_scaled_diagonal", tp=f"{type(H).__module__}."
@@ -845,14 +847,8 @@ def e1_scaled_diagonal(H):
     if ctx.double:
         return e1_scaled(C(H, H), right_half=True)
     if dr.is_diff_v(H) and dr.grad_enabled(H):
-        # S(H0) + S'(H0) (H - H0), dS/dH = (1+i) (S - 1/z) = (1+i) S - 1/H (0 where not finite:
-        # H0 = 0), as _linearized attaches e1_scaled's
-        H0 = dr.detach(H)
-        S0 = e1_scaled_diagonal(H0)
-        d_r, d_i = S0.real - S0.imag - 1.0 / H0, S0.real + S0.imag
-        ok = dr.isfinite(d_r) & dr.isfinite(d_i)
-        dH = H - H0
-        return C(dr.fma(dr.select(ok, d_r, 0.0), dH, S0.real), dr.fma(dr.select(ok, d_i, 0.0), dH, S0.imag))
+        # e1_scaled's derivative attached to this function's value (z = H + iH carries dz = (1+i) dH)
+        return _linearized(C(H, H), "e1_scaled", "complex", ctx, value=e1_scaled_diagonal(dr.detach(H)))
     # beyond [A1], u = (1 + sqrt 2) H >= 1: region [B] (no region test of its own); |z| huge: 1/z
     r, i = dr.if_stmt((H,), H < DIAGONAL_H, _diagonal_series,
                       lambda H: _rhp_rational(H, H, True, ctx), label="e1_scaled diagonal")

@@ -143,7 +143,6 @@ def main(argv=None) -> int:
         ("rule pieces unrolled", {"type": "airlight"},
          [(dual, "_gauss_rule_v", lambda *a, loop=False, _f=dual._gauss_rule_v: _f(*a))]),
         ("ladder from the peak", {"type": "airlight"}, [(dual, "_peak_breakpoints", _ladder_from_peak)]),
-        # ... and the product weights by the Bessel moments at every x (no series region)
         # ... and the series region's weights by their truncated Taylor series (10 terms) instead of
         # the degree-6 Chebyshev interpolants
         ("weights by Taylor", {"type": "airlight"},
@@ -154,6 +153,7 @@ def main(argv=None) -> int:
         ("closest point by e1_scaled", {"type": "airlight"},
          [(dual, "e1_scaled_diagonal",
            lambda H: special.e1_scaled(dual._types(type(H))[1](H, H), right_half=True))]),
+        # ... and the product weights by the Bessel moments at every x (no series region)
         ("weights by moments", {"type": "airlight"},
          [(angular, "_plain_weights", lambda x, K: angular._weights(angular.scaled_sph_bessel_i(x, K), K))]),
         # ... and every far half with its Bessel piece in v, even where the w rule takes it whole

@@ -748,17 +748,18 @@ def _exp_mul_signed(sgn, x, y, ar, ai, ctx):
     return half * (half * pr), half * (half * pi)
 
 
-def _linearized(z, fn, kind, ctx, value=None):
+def _linearized(z, fn, kind, ctx, value=None, derivative=None):
     """f(z) with its derivative attached: f(z0) + f'(z0) (z - z0), z0 = detach(z), zero in value and
     exact in the first derivative, so AD never sees the regions' iterations, only this one product
     (forward and reverse mode alike, in Dr.Jit's complex convention, as its own z*z). Not a
     ``drjit.CustomOp``: one traversed forward (a grey sigma_t's tangent, ``dual._linearized``) and then
     again crashed Dr.Jit 1.5, and every traversal called back into Python. A non-finite f'(z0) (only
-    at the poles, z -> 0) is taken as 0: the value stays f(z0), never NaN. ``value``: f(z0) where
-    the caller has it (``e1_scaled_diagonal``'s own regions), else evaluated here."""
+    at the poles, z -> 0) is taken as 0: the value stays f(z0), never NaN. ``value``,
+    ``derivative``: f(z0) and f'(z0) where the caller has them (``e1_scaled_diagonal``'s own
+    regions), else evaluated here."""
     z0 = dr.detach(z)
     out = _evaluate(z0, fn, kind, ctx) if value is None else value
-    d = _derivative(z0, out, fn, kind, ctx)
+    d = _derivative(z0, out, fn, kind, ctx) if derivative is None else derivative
     if kind == "complex":
         ok = dr.isfinite(d.real) & dr.isfinite(d.imag)
         d = ctx.C(dr.select(ok, d.real, 0.0), dr.select(ok, d.imag, 0.0))
@@ -832,13 +833,35 @@ def _diagonal_series(H):
     return (_horner(H, qr) - lnH * _horner(H, er), _horner(H, qi) - lnH * _horner(H, ei_))
 
 
+def _diagonal(H, ctx, derivative: bool):
+    """S(H(1+i)) (float32, H >= 0 detached) and, with ``derivative``, S'(z) as ``e1_scaled``'s:
+    [A1] with S - 1/z (1/z = (1-i)/(2H)), or beyond it [B] with [B]'s own derivative (S - 1/z
+    cancels at large |z|), under one symbolic ``if``; |z| huge: S = 1/z; H = 0: S = inf + 0j."""
+    def series(H):
+        r, i = _diagonal_series(H)
+        q = 0.5 / H
+        return (r, i, r - q, i + q) if derivative else (r, i)
+
+    def rational(H):          # beyond [A1], u = (1 + sqrt 2) H >= 1: [B] (no region test of its own)
+        r, i = _rhp_rational(H, H, True, ctx)
+        return (r, i) + _pf_scaled_deriv(H, H, ctx.P) if derivative else (r, i)
+
+    out = dr.if_stmt((H,), H < DIAGONAL_H, series, rational, label="e1_scaled diagonal")
+    huge, inv = H > ctx.P.huge, 0.5 / H
+    zero = H == 0.0
+    S = ctx.C(dr.select(zero, dr.inf, dr.select(huge, inv, out[0])),
+              dr.select(zero, 0.0, dr.select(huge, -inv, out[1])))
+    return (S, ctx.C(out[2], out[3])) if derivative else S
+
+
 def e1_scaled_diagonal(H):
     r""":math:`S(H(1+i)) = e^{z}E_1(z)` at :math:`z = H + iH`, for a real Dr.Jit array ``H >= 0``
     (the dual formulation's closest point, where :math:`v = 1`): a complex array of ``H``'s
     precision, the value of ``e1_scaled(H + iH)``. In float32: region [A1] (module docstring) or
     [B], under one symbolic ``if`` (SIMD packets with lanes on both sides evaluate both), and where
     ``H`` tracks derivatives that value with ``e1_scaled``'s derivative attached
-    (:math:`dS/dH = (1+i)S'(z)`); float64: ``e1_scaled``. ``H = 0``: ``inf + 0j``, as ``e1_scaled(0)``."""
+    (:math:`dS/dH = (1+i)S'(z)`, from the same branch: :func:`_diagonal`); float64: ``e1_scaled``.
+    ``H = 0``: ``inf + 0j``, as ``e1_scaled(0)``."""
     kind, ctx = _classify(H, "e1_scaled_diagonal")
     if kind != "real":
         raise TypeError(_TYPE_MSG.format(fn="e1_scaled_diagonal", tp=f"{type(H).__module__}."
@@ -847,11 +870,7 @@ def e1_scaled_diagonal(H):
     if ctx.double:
         return e1_scaled(C(H, H), right_half=True)
     if dr.is_diff_v(H) and dr.grad_enabled(H):
-        # e1_scaled's derivative attached to this function's value (z = H + iH carries dz = (1+i) dH)
-        return _linearized(C(H, H), "e1_scaled", "complex", ctx, value=e1_scaled_diagonal(dr.detach(H)))
-    # beyond [A1], u = (1 + sqrt 2) H >= 1: region [B] (no region test of its own); |z| huge: 1/z
-    r, i = dr.if_stmt((H,), H < DIAGONAL_H, _diagonal_series,
-                      lambda H: _rhp_rational(H, H, True, ctx), label="e1_scaled diagonal")
-    huge, inv = H > ctx.P.huge, 0.5 / H
-    zero = H == 0.0
-    return C(dr.select(zero, dr.inf, dr.select(huge, inv, r)), dr.select(zero, 0.0, dr.select(huge, -inv, i)))
+        # attached by _linearized (z = H + iH carries dz = (1+i) dH)
+        S0, d = _diagonal(dr.detach(H), ctx, True)
+        return _linearized(C(H, H), "e1_scaled", "complex", ctx, value=S0, derivative=d)
+    return _diagonal(H, ctx, False)

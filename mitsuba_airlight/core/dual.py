@@ -623,28 +623,74 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
         H = st * geo.h
         e = _endpoint_terms(geo, hv, st, ih, plan.reduced)
         near = _residual_v(geo, st, H, f, K, hv.v_a, hv.v_n, bps_near,
-                           lambda v, c: ln.r0[c] + ln.r1[c] * v, nc, ih, skip)
+                           lambda v, c: ln.r0[c] + ln.r1[c] * v, nc, ih, skip, hold=not skip)
         far_v = _maybe_empty(lambda lo, hi: _residual_v(geo, st, H, f, K, lo, hi, bps_far,
                                                         lambda v, c: ln.s0[c] - ln.s1[c] / v, nc, ih, skip),
                              hv.v_f, ln.v_top, nc, skip and w_only is not None)
         far_w = _residual_w(geo, st, H, f, K, ln.w_T, hv.w_b, bps_far,
                             lambda w, c: ln.s0[c] + ln.s1[c] * w, ln.R_b, e.T_b, e.je_b, nc, ih, skip,
                             None if w_only is None else (hv.w_f, e.je_f, e.T_f))
+        ends = None if skip else _near_ends(geo, hv, f, st, ih, ln)
         for c in (range(nc) if medium.grey else [gi]):
             lin = ln.r0[c] * e.dI0 + ln.r1[c] * e.dI1 + ln.s0[c] * e.dJ0 + ln.s1[c] * e.dJ1
-            resid = dr.select(hv.has_near, near[c], 0.0) + dr.select(hv.has_far, far_v[c] + far_w[c], 0.0)
+            n_c = near[c] if ends is None else near[c] + ends[c]
+            resid = dr.select(hv.has_near, n_c, 0.0) + dr.select(hv.has_far, far_v[c] + far_w[c], 0.0)
             out[c] = 2.0 * medium.sigma_s[c] * (lin + resid)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Derivative passes: the near half's pieces at fixed v, its ends by the Leibniz rule
+# --------------------------------------------------------------------------------------------
+#
+# The near half's exact residual integral ih int_{v_a}^{v_n} T(v) R(v) dv does not depend on where
+# it is split. So derivative passes hold its piece edges (ladder rungs, kinks) at their values:
+# d/dtheta of each piece is then the rule applied to d/dtheta (T R) at fixed nodes, and the half's
+# outer ends add their Leibniz terms, ih [T R dv] from v_a to v_n (:func:`_near_ends`). AD of the rule
+# with moving nodes differentiates the same integral to the rule's accuracy, through every node's
+# position: hg_halo's reverse pass over every parameter at 256^2, 16 spp, 4.35x -> 3.95x the primal
+# (``scripts/gradients.py``). Against central differences of the float64 quadrature the light
+# position's derivative is 8e-6 of |grad L| where moving nodes gave 2.5e-5 (g = 0.99; per component,
+# 2.1e-4 of a component 55x smaller than |grad L|, against 3.4e-5). Not the far half: there the
+# natural scale moves with the geometry (v_f ~ 1/h for a light next to the ray line, the tail's
+# e^{H/w} as w -> 0), and nodes held in v or w resolve the derivative poorly (d/dp 6.5e-3 off for a
+# light 1e-4 from the ray behind the camera, 0.21 at g = -0.99: tests/test_gradients.py's core rays).
+# The lines stay differentiated: held, they leave the rule the whole of f's derivative to integrate
+# (d/dI 4e-3 off at g = -0.99).
+
+def _near_ends(geo, hv: _Halves, f: Angular, st, ih, ln: _Lines):
+    """The near residual's Leibniz terms, zero in value: per channel ih [T R dv] from v_a to v_n
+    (R = (f - r0 - r1 v)/(1+v^2)), with coefficients that carry no derivative; None where neither end
+    has one. An end without one (v_n = 1 where the segment spans the closest point) adds nothing."""
+    def term(v, sign):
+        if not dr.grad_enabled(v):
+            return None
+        with dr.suspend_grad():
+            fv = f(*_at(geo.point_v(v)))
+            k = (sign * ih * _T_v(geo, st, v)) / (1.0 + v * v)
+            coef = [k * (y - (r0 + r1 * v)) for y, r0, r1 in zip(fv, ln.r0, ln.r1)]
+        dv = v - dr.detach(v)
+        return [c * dv for c in coef]
+
+    terms = [t for t in (term(hv.v_a, -1.0), term(hv.v_n, 1.0)) if t is not None]
+    if not terms:
+        return None
+    return [sum(t[c] for t in terms[1:]) + terms[0][c] for c in range(len(terms[0]))]
+
+
 # --------------------------------------------------------------------------------------------
 # Residual integration
 # --------------------------------------------------------------------------------------------
 
-def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.0, skip=False):
+def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.0, skip=False, hold=False):
     """Sum over the pieces of [v_lo, v_hi] (split at bps) of int e^{-Hv}(f-l)/(1+v^2) dv,
     times e^{-sigma_t t_h} (carried by T at each piece's low end), times ``ih`` (applied before T).
     ``skip``: the pieces in a symbolic loop, each under a symbolic ``if`` on being non-empty
-    (:func:`_sum_pieces`)."""
+    (:func:`_sum_pieces`). ``hold``: the edges without derivatives (the near half in derivative
+    passes, whose ends' terms :func:`_near_ends` adds)."""
     edges = [v_lo] + [dr.clip(b, v_lo, v_hi) for b in bps] + [v_hi]
+    if hold:
+        edges = [dr.detach(e) for e in edges]
     return _sum_pieces(lambda lo, hi, last: _piece_v(geo, sigma_t, H, angular_fn, K, lo, hi, line, nc, ih),
                        edges, nc, skip)
 

@@ -513,6 +513,24 @@ def test_reverse_pass_is_one_adjoint_kernel():
     assert broadcast.deferred is None       # (only set while render_backward traces the radiance)
 
 
+def test_spot_reverse_pass_scatters_no_radiance_value():
+    """A spot light's radiance is integrated on the compacted lanes its cone reaches and scattered
+    back (``airlight._add_light``). In dr.backward only its derivatives are used, so the scatter
+    carries a zero value with the radiance's derivatives: one kernel of the radiance over the lit
+    lanes (its adjoint), not a forward-only kernel that computes the radiance to scatter it first
+    (scenes/spot_floor.xml: 18k operations of 40k); the gradients are those of the render (tests
+    above and tests/test_light_paths.py::test_sigma_t_gradient_through_the_camera_transmittance)."""
+    from pathlib import Path
+    from mitsuba_airlight.tools.render import load_scene
+    scene = load_scene(Path(__file__).resolve().parent.parent / "scenes" / "spot_floor.xml", spp=1, res=(RES, RES))
+    params = mi.traverse(scene)
+    keys = [KEYS[k] for k in ("sigma_t", "albedo", "g")] + [k for k in params.keys() if k.endswith("intensity.value")]
+    jit, _, grads = _backward_kernels(scene, params, keys, 1)
+    big = [n for n in jit if n > 5000]      # the film's, the surface's and the compaction's are smaller
+    assert len(big) == 1, f"the lit lanes' radiance took {len(big)} kernels of {big} operations"
+    assert all(np.all(np.isfinite(g)) and np.any(g != 0) for g in grads)
+
+
 def test_reverse_pass_medium_coefficients_not_reduced_per_use():
     scene = _halo()
     params = mi.traverse(scene)

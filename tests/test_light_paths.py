@@ -166,19 +166,21 @@ def test_rays_against_float64_piecewise_transmittance(name):
     assert rel.max() <= RAY_RTOL
 
 
-@pytest.mark.parametrize("medium", ["a", "b"])
-def test_sigma_t_gradient_of_every_medium_on_the_light_path(medium):
-    """d image / d sigma_t of box A (the lamp's; it enters box B's pixels only through G) and of box B,
-    forward mode against Richardson-extrapolated central differences (steps 1 % and 2 % of the value):
-    every pixel within 1e-3 of the largest derivative (measured: 1.6e-5 for A), and A's derivative on
-    the right half of the image (box B) is not zero: it comes through the light path."""
+def _sigma_t_gradient_against_fd(name, key, scene_camera=False):
+    """(forward-mode d image / d sigma_t of medium ``key``, its Richardson-extrapolated central
+    differences at steps 1 % and 2 % of the value), 16x16, fixed pixel positions; the default
+    camera, or the scene's pose and medium (``scene_camera``)."""
     cam_ = cam(res=16)
+    d = SCENES[name]()
     cam_["sampler"] = {"type": "stratified", "sample_count": 1, "jitter": False}
-    d = SCENES["two_boxes_lamp_in_a"]()
+    if scene_camera:
+        cam_["to_world"] = d["sensor"]["to_world"]
+        if "medium" in d["sensor"]:
+            cam_["medium"] = d["sensor"]["medium"]
     d["sensor"] = cam_
     scene = mi.load_dict({"type": "scene", **d, "integrator": {"type": "airlight"}})
     params = mi.traverse(scene)
-    key = f"{medium}.sigma_t.value.value"
+    key = f"{key}.sigma_t.value.value"
     base = float(np.asarray(params[key]).ravel()[0])
 
     def put(v, grad=False):
@@ -203,12 +205,33 @@ def test_sigma_t_gradient_of_every_medium_on_the_light_path(medium):
             diff[h] = (up - np.asarray(mi.render(scene, spp=1), float)) / (2 * h * base)
     finally:
         put(base)
-    fd = (4 * diff[0.01] - diff[0.02]) / 3
+    return g, (4 * diff[0.01] - diff[0.02]) / 3
+
+
+@pytest.mark.parametrize("medium", ["a", "b"])
+def test_sigma_t_gradient_of_every_medium_on_the_light_path(medium):
+    """d image / d sigma_t of box A (the lamp's; it enters box B's pixels only through G) and of box B,
+    forward mode against Richardson-extrapolated central differences (steps 1 % and 2 % of the value):
+    every pixel within 1e-3 of the largest derivative (measured: 1.6e-5 for A), and A's derivative on
+    the right half of the image (box B) is not zero: it comes through the light path."""
+    g, fd = _sigma_t_gradient_against_fd("two_boxes_lamp_in_a", medium)
     err = float(np.abs(g - fd).max() / np.abs(fd).max())
     print(medium, "sigma_t: worst pixel error / largest", err, "box B half", g[:, 8:].sum(), fd[:, 8:].sum())
     assert np.all(np.isfinite(g)) and err <= 1e-3
     if medium == "a":
         assert abs(fd[:, 8:].sum()) > 0.01 * np.abs(fd).sum() and np.sign(g[:, 8:].sum()) == np.sign(fd[:, 8:].sum())
+
+
+def test_sigma_t_gradient_through_the_camera_transmittance():
+    """nested_box, d image / d sigma_t of the fog the camera sits in: the dense box's stretch is seen
+    through the fog's transmittance T_cam, and its radiance (lit through the fog: compacted lanes,
+    scattered back) times dT_cam is part of the derivative, so that stretch's scatter must carry the
+    radiance's value in the derivative pass (``AnalyticBase._derivatives_only``). Forward mode
+    against central differences as above: every pixel within 1e-3 of the largest derivative."""
+    g, fd = _sigma_t_gradient_against_fd("nested_box", "fog", scene_camera=True)
+    err = float(np.abs(g - fd).max() / np.abs(fd).max())
+    print("fog sigma_t: worst pixel error / largest", err)
+    assert np.all(np.isfinite(g)) and err <= 1e-3
 
 
 def test_coupling_of_lights_and_media():

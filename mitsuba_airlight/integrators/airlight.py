@@ -292,8 +292,12 @@ class AirlightIntegrator(AnalyticBase):
                               None if med.sigma_t_ad is None else [gather(x) for x in med.sigma_t_ad])
             t0, t1 = (dr.gather(type(t), t, idx) for t in (t_in, t_out))
             L = mi.Spectrum(self.light_radiance(mm, lm, gather(o), gather(d), [(t0, t1)], wl, mi.Bool(True), sub))
+        if not self.values_read and dr.grad_enabled(L):
+            # (a derivative pass that reads only the derivatives: the adjoint or tangent kernel
+            # computes the radiance where it needs it, so the scatter carries none)
+            L = dr.replace_grad(dr.zeros(mi.Spectrum, dr.width(L)), L)
         dr.scatter_reduce(dr.ReduceOp.Add, total, L if n_lit else dr.detach(L), ray, keep)
-        if not dr.grad_enabled(L):      # (in a derivative pass the adjoint kernel recomputes it anyway)
+        if not dr.grad_enabled(L):
             dr.eval(total)
 
     def light_bound(self, mm, prm, geo, o, med):

@@ -9,6 +9,8 @@ camera-side transmittance, asks the subclass for each segment's radiance
 """
 from __future__ import annotations
 
+import contextlib
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -271,7 +273,7 @@ class AnalyticBase(mi.SamplingIntegrator):
     def render_forward(self, scene, params, sensor=0, seed=0, spp=0):
         with self._host_values_read(scene), dr.suspend_grad():
             sensor, sampler, spp, ray, weight, pos = self._camera_samples(scene, sensor, seed, spp)
-            with dr.resume_grad():
+            with dr.resume_grad(), self._derivatives_only():
                 L, _, _ = self.sample(scene, sampler, ray, sensor.get_medium())
                 dr.forward_to(L)
                 dL = dr.grad(L)
@@ -307,7 +309,8 @@ class AnalyticBase(mi.SamplingIntegrator):
         also reaches directly is passed again by the second."""
         broadcast.deferred = deferred = []
         try:
-            L, _, _ = self.sample(scene, sampler, ray, medium)
+            with self._derivatives_only():
+                L, _, _ = self.sample(scene, sampler, ray, medium)
         finally:
             broadcast.deferred = None
         dr.set_grad(L, adjoint)
@@ -323,6 +326,27 @@ class AnalyticBase(mi.SamplingIntegrator):
 
     def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active, sampler):  # pragma: no cover
         raise NotImplementedError
+
+    #: the radiance's value is read (False only while a derivative pass traces a segment whose
+    #: radiance nothing multiplies by a differentiated factor, see :meth:`_derivatives_only`)
+    values_read = True
+
+    @contextlib.contextmanager
+    def _derivatives_only(self):
+        """The scope of render_forward's and render_backward's trace of :meth:`sample`: there only
+        the radiance's derivatives are used (the tangent splatted, the adjoint propagated), never its
+        value, except where it is multiplied by a factor that has derivatives of its own (the camera
+        transmittance of an earlier stretch through a differentiated medium): inside, a segment's
+        :attr:`values_read` is False unless its T_cam tracks a gradient. Lights that scatter their
+        compacted lanes' radiance (``airlight._add_light``) then scatter a zero value with the
+        radiance's derivatives, so no kernel computes the radiance only to scatter it (spot_floor's
+        reverse pass at 256^2, 16 spp: 18k operations over the lit rays, 75 ms of about 600)."""
+        self._value_free = True
+        try:
+            yield
+        finally:
+            self._value_free = False
+            self.values_read = True
 
     def sample(self, scene, sampler, ray, medium=None, active=True):
         """Radiance along camera rays (Mitsuba's ``SamplingIntegrator.sample``; returns ``(L, True, [])``).
@@ -399,6 +423,7 @@ class AnalyticBase(mi.SamplingIntegrator):
             if not mm.lights:
                 continue
             in_m = active & (medium == mi.MediumPtr(mm.medium))
+            self.values_read = not getattr(self, "_value_free", False) or dr.grad_enabled(T_cam)
             Ls = self.segment_radiance(mm, ray.o, ray.d, mi.Float(0.0), t_end,
                                        ray.wavelengths, in_m, sampler)
             L[in_m] += T_cam * mi.Spectrum(Ls)

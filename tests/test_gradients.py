@@ -531,6 +531,82 @@ def test_spot_reverse_pass_scatters_no_radiance_value():
     assert all(np.all(np.isfinite(g)) and np.any(g != 0) for g in grads)
 
 
+def test_spot_pose_reverse_mode_matches_finite_differences():
+    """A spot's ``to_world`` differentiated in reverse mode. Mitsuba hands it over as an
+    ``mi.AffineTransform4f``, not a Dr.Jit array: the model must still see that a gradient is
+    tracked (``scene.tracks_gradients``), or the lights take the symbolic light loop, whose reverse
+    pass Dr.Jit refuses (``LoopOp::backward(): ... requires a 'max_iterations' hint``). d loss / d
+    (the translation's x and z, the matrix's last column) against Richardson-extrapolated central
+    differences of the render, scenes/spot_floor.xml at 16x16 with one stratum-centre sample per
+    pixel: within 1e-3 of the larger component (measured: 2e-4 of it)."""
+    from pathlib import Path
+    scene = mi.load_file(str(Path(__file__).resolve().parent.parent / "scenes" / "spot_floor.xml"),
+                         res_x=RES, res_y=RES, spp=1)
+    cam = scene.sensors()[0]
+    cam_params = mi.traverse(cam)
+    sensor = mi.load_dict({"type": "perspective", "fov": float(np.ravel(cam_params["x_fov"])[0]),
+                           "to_world": mi.ScalarTransform4f(np.array(cam_params["to_world"].matrix, dtype=float).reshape(4, 4)),
+                           "medium": cam.get_medium(),
+                           "film": {"type": "hdrfilm", "width": RES, "height": RES, "rfilter": {"type": "box"}},
+                           "sampler": {"type": "stratified", "sample_count": 1, "jitter": False}})
+    params = mi.traverse(scene)
+    key = "spot.to_world"
+    base = np.array(params[key].matrix, dtype=float).reshape(4, 4)
+    W = mi.TensorXf(np.random.default_rng(11).uniform(0.0, 1.0, (RES, RES, 3)).astype(np.float32))
+
+    def put(m):
+        params[key] = mi.AffineTransform4f(mi.Matrix4f(m))
+        params.update()
+
+    def loss(img):
+        return dr.sum(img * W, axis=None)
+    try:
+        put(base)
+        dr.enable_grad(params[key])
+        params.update()
+        dr.backward(loss(mi.render(scene, params, sensor=sensor, spp=1, seed=0)))
+        g = np.array(dr.grad(params[key]).matrix, dtype=float).reshape(4, 4)
+        dr.disable_grad(params[key])
+        fd = []
+        for row in (0, 2):
+            d = {}
+            for h in (0.0025, 0.005):       # (steps of 0.01 and more cross the cone's kinks: 1e-2 off)
+                m_up, m_dn = base.copy(), base.copy()
+                m_up[row, 3] += h
+                m_dn[row, 3] -= h
+                put(m_up)
+                up = float(np.asarray(loss(mi.render(scene, sensor=sensor, spp=1, seed=0))).ravel()[0])
+                put(m_dn)
+                dn = float(np.asarray(loss(mi.render(scene, sensor=sensor, spp=1, seed=0))).ravel()[0])
+                d[h] = (up - dn) / (2 * h)
+            fd.append((4 * d[0.0025] - d[0.005]) / 3)
+    finally:
+        put(base)
+    ad = np.array([g[0, 3], g[2, 3]])
+    fd = np.array(fd)
+    print("spot translation d loss: AD", ad, "FD", fd)
+    assert np.all(np.isfinite(ad)) and np.abs(fd).max() > 0
+    assert np.abs(ad - fd).max() <= 1e-3 * np.abs(fd).max(), (ad, fd)
+
+
+def test_shadowed_light_position_widened_once():
+    """A light integrated on its own compacted lanes (the lighthouse's ship lamp: closed-form shadows
+    of the scene's convex shapes) uses its position in the rays' geometry, its cone interval and
+    its shadow intervals; each use of the width-1 value was a reduction kernel of its own in reverse
+    mode. Widened once (``LightModel.wide_position``), differentiating the position launches about
+    as many kernels in dr.backward as differentiating the albedo (21 against 20 at 16x16; 115
+    before), and the gradient is the same."""
+    from pathlib import Path
+    from mitsuba_airlight.tools.render import load_scene
+    scene = load_scene(Path(__file__).resolve().parent.parent / "scenes" / "lighthouse.xml", spp=1, res=(RES, RES))
+    params = mi.traverse(scene)
+    jit_p, red_p, (g,) = _backward_kernels(scene, params, ["ship.position"], RES * RES)
+    jit_a, red_a, _ = _backward_kernels(scene, params, ["fog.albedo.value.value"], RES * RES)
+    assert len(jit_p) <= len(jit_a) + 5, (len(jit_p), len(jit_a))
+    assert len(red_p) <= len(red_a) + 12, (len(red_p), len(red_a))
+    assert np.all(np.isfinite(g)) and np.any(g != 0)
+
+
 def test_reverse_pass_medium_coefficients_not_reduced_per_use():
     scene = _halo()
     params = mi.traverse(scene)

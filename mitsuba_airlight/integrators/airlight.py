@@ -183,13 +183,14 @@ class AirlightIntegrator(AnalyticBase):
         # not empty, and its bound is above light_cutoff). The light's parameters are opaque, so
         # lights of one kind share one compiled kernel, and gather/scatter keep AD recording.
         for lm in singles:
-            geo = lm.geometry(o, d)        # once for the whole batch: lit interval and bound
-            t_in, t_out = lm.lit_interval(geo, t_a, t_b)
+            p = lm.wide_position(n)
+            geo = lm.geometry(o, d, p)     # once for the whole batch: lit interval and bound
+            t_in, t_out = lm.lit_interval(geo, t_a, t_b, p)
             mask = active & (t_out > t_in)
             if self.light_cutoff > 0 and not mm.lit_through(lm):   # (the bound assumes a path in mm)
                 prm = lm.light_params(wavelengths)
                 mask &= self.light_bound(mm, prm, geo, o, med) >= self.light_cutoff
-            pieces = self.lit_pieces(lm, o, d, t_in, t_out, mask, sampler)
+            pieces = self.lit_pieces(lm, o, d, t_in, t_out, mask, sampler, p)
             self._add_light(total, mm, lm, *_stacked(pieces, n), o, d, wavelengths, med)
         return dr.select(active, total, 0.0)
 

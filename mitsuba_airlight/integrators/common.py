@@ -200,13 +200,14 @@ class AnalyticBase(mi.SamplingIntegrator):
             vis = self.occluders_of(lm).visible(x, dr.detach(lm.position()), ok)
         return dr.select(vis, value, 0.0)
 
-    def lit_pieces(self, lm, o, d, t_in, t_out, mask, sampler):
+    def lit_pieces(self, lm, o, d, t_in, t_out, mask, sampler, p=None):
         """The parts of [t_in, t_out] (the light's cone interval) that light ``lm`` reaches past the
         scene's occluders, as ``[(mask, t_in, t_out), ...]`` over the whole batch: one piece without
         occluders; else the lit intervals of :func:`shadows.lit_intervals`: closed form for convex
         occluders, differentiable in the light's pose (the moving shadow edges are part of the
         derivative); sampled visibility, jittered by one sampler dimension, for the rest (detached:
-        the motion of those edges is not differentiated)."""
+        the motion of those edges is not differentiated). ``p``: the light's position as the caller
+        widened it (``LightModel.wide_position``)."""
         if not self.shadowed(lm):
             return [(mask, t_in, t_out)]
         F = type(o.x)
@@ -214,7 +215,8 @@ class AnalyticBase(mi.SamplingIntegrator):
         sampled = occ.sampled is not None
         xi = sampler.next_1d(mask) if sampler is not None and sampled else F(0.5)
         iv = shadows.lit_intervals(occ, dr.detach(o), dr.detach(d), t_in, t_out,
-                                   lm.position(), xi, self.shadow_samples, self.shadow_refine, mask)
+                                   lm.position() if p is None else p, xi, self.shadow_samples,
+                                   self.shadow_refine, mask)
         dr.eval(iv.t_in, iv.t_out, iv.lit)
         return [(mask & lit, a, b) for a, b, lit in zip(iv.t_in, iv.t_out, iv.lit)]
 

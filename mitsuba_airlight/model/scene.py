@@ -316,18 +316,27 @@ class LightModel:
         cutoff, beam = self.spot_angles_opaque()
         return spot_cones(self.spot_axis(), dr.cos(cutoff), dr.cos(beam), self.has_beam_edge)
 
-    def geometry(self, o, d):
+    def geometry(self, o, d, p=None):
         """The core's closest-approach :class:`~mitsuba_airlight.core.geometry.Geometry` of the rays
-        and this light: built once per ray batch, for :meth:`lit_interval` and the light bound."""
-        return Geometry.of(o, d, self.position())
+        and this light: built once per ray batch, for :meth:`lit_interval` and the light bound.
+        ``p``: the light's position as the caller widened it (:meth:`wide_position`)."""
+        return Geometry.of(o, d, self.position() if p is None else p)
 
-    def lit_interval(self, geo, t_a, t_b):
+    def wide_position(self, width: int):
+        """The light's position for ``width`` rays: widened once by :func:`broadcast` where it is
+        differentiated (each use of the width-1 value in the rays' geometry, cone interval and shadow
+        intervals was a reduction kernel of its own in reverse mode: 84 kernels and 240 ms of the
+        lighthouse's 414 ms reverse pass at 256², its ship lamp's position), else as it is."""
+        p = self.position()
+        return broadcast(p, width) if dr.grad_enabled(p) else p
+
+    def lit_interval(self, geo, t_a, t_b, p=None):
         """The part of [t_a, t_b] the light reaches: a spot's cutoff cone (one interval, the cone
         being convex); the whole segment for a point light. Solved by the core relative to the light's
         closest point (``geo``: :meth:`geometry`), so it stays accurate far from the origin and for rays
         grazing the apex; a spot's ends come back in double precision (a float32 t ~ |p - o| is off by
         ulp(t)/h in u = (t - t_h)/h, a large error at a hard edge near the apex)."""
-        return lit_interval(geo, self.position(), self.cones()[0], t_a, t_b)
+        return lit_interval(geo, self.position() if p is None else p, self.cones()[0], t_a, t_b)
 
     def spec(self, mm: "MediumModel", d, wavelengths, active=True, width: int = 1,
              degree: Optional[int] = None, reduced: bool = True, transmit=None, crossings=None) -> LightSpec:
@@ -494,8 +503,15 @@ def host_cones(lights) -> list:
 
 def tracks_gradients(params) -> bool:
     """Whether any parameter of ``params`` (``mi.traverse`` of a plugin or scene) has gradients enabled:
-    false inside the primal pass of ``mi.render`` (which suspends them)."""
-    return any(dr.grad_enabled(v) for _, v in params.items() if dr.is_array_v(v))
+    false inside the primal pass of ``mi.render`` (which suspends them). Transforms (a spot's, a
+    sensor's ``to_world``: ``mi.AffineTransform4f``, not a Dr.Jit array) by their matrix: missed,
+    a differentiated spot pose took the light loop, whose reverse pass Dr.Jit refuses."""
+    def tracked(v):
+        if dr.is_array_v(v):
+            return dr.grad_enabled(v)
+        m = getattr(v, "matrix", None)
+        return m is not None and dr.is_array_v(m) and dr.grad_enabled(m)
+    return any(tracked(v) for _, v in params.items())
 
 
 def _value_range(a) -> str:

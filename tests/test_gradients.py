@@ -475,7 +475,7 @@ def _backward_kernels(scene, params, keys, n_rays):
             dr.kernel_history()
             dr.backward(loss)
             grads = [dr.grad(params[k]) for k in keys]
-            dr.eval(grads)
+            dr.eval([getattr(g, "matrix", g) for g in grads])
             dr.sync_thread()
             hist = dr.kernel_history()
             for k in keys:
@@ -485,7 +485,7 @@ def _backward_kernels(scene, params, keys, n_rays):
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     jit = [e["operation_count"] for e in hist if e["type"] == dr.KernelType.JIT and e["size"] >= n_rays]
     reductions = [e for e in hist if e["type"] == dr.KernelType.BlockReduce and e["size"] == n_rays]
-    return jit, reductions, [np.asarray(g, dtype=float).ravel() for g in grads]
+    return jit, reductions, [np.asarray(getattr(g, "matrix", g), dtype=float).ravel() for g in grads]
 
 
 def _halo(res=RES):
@@ -538,7 +538,9 @@ def test_spot_pose_reverse_mode_matches_finite_differences():
     pass Dr.Jit refuses (``LoopOp::backward(): ... requires a 'max_iterations' hint``). d loss / d
     (the translation's x and z, the matrix's last column) against Richardson-extrapolated central
     differences of the render, scenes/spot_floor.xml at 16x16 with one stratum-centre sample per
-    pixel: within 1e-3 of the larger component (measured: 2e-4 of it)."""
+    pixel: within 1e-3 of the larger component (measured: 2e-4 of it). The pose is widened once
+    for the rays' geometry and cone interval: about as many reductions over the rays in dr.backward as
+    with the albedo alone."""
     from pathlib import Path
     scene = mi.load_file(str(Path(__file__).resolve().parent.parent / "scenes" / "spot_floor.xml"),
                          res_x=RES, res_y=RES, spp=1)
@@ -587,6 +589,12 @@ def test_spot_pose_reverse_mode_matches_finite_differences():
     print("spot translation d loss: AD", ad, "FD", fd)
     assert np.all(np.isfinite(ad)) and np.abs(fd).max() > 0
     assert np.abs(ad - fd).max() <= 1e-3 * np.abs(fd).max(), (ad, fd)
+    # the pose widened once for the rays' geometry and cone interval (LightModel.wide_position,
+    # wide_cone): about as many reductions over the rays as the albedo's (4 against 3; 10 before)
+    jit_t, red_t, _ = _backward_kernels(scene, params, [key], RES * RES)
+    albedo = [k for k in params.keys() if k.endswith("albedo.value.value")]
+    jit_a, red_a, _ = _backward_kernels(scene, params, albedo, RES * RES)
+    assert len(red_t) <= len(red_a) + 2, (len(red_t), len(red_a))
 
 
 def test_shadowed_light_position_widened_once():

@@ -185,7 +185,7 @@ class AirlightIntegrator(AnalyticBase):
         for lm in singles:
             p = lm.wide_position(n)
             geo = lm.geometry(o, d, p)     # once for the whole batch: lit interval and bound
-            t_in, t_out = lm.lit_interval(geo, t_a, t_b, p)
+            t_in, t_out = lm.lit_interval(geo, t_a, t_b, p, lm.wide_cone(n))
             mask = active & (t_out > t_in)
             if self.light_cutoff > 0 and not mm.lit_through(lm):   # (the bound assumes a path in mm)
                 prm = lm.light_params(wavelengths)

@@ -330,13 +330,24 @@ class LightModel:
         p = self.position()
         return broadcast(p, width) if dr.grad_enabled(p) else p
 
-    def lit_interval(self, geo, t_a, t_b, p=None):
+    def wide_cone(self, width: int):
+        """The spot's lit cone (:meth:`cones`' first; None for a point light) for ``width`` rays, its
+        axis widened once where the pose is differentiated, as :meth:`wide_position` (the street's
+        lamp's ``to_world``: 55 reductions in dr.backward, 3 with the albedo alone)."""
+        cone = self.cones()[0]
+        if cone is None or not dr.grad_enabled(cone.axis):
+            return cone
+        return Cone(broadcast(cone.axis, width), cone.cos_angle)
+
+    def lit_interval(self, geo, t_a, t_b, p=None, cone=None):
         """The part of [t_a, t_b] the light reaches: a spot's cutoff cone (one interval, the cone
         being convex); the whole segment for a point light. Solved by the core relative to the light's
         closest point (``geo``: :meth:`geometry`), so it stays accurate far from the origin and for rays
         grazing the apex; a spot's ends come back in double precision (a float32 t ~ |p - o| is off by
-        ulp(t)/h in u = (t - t_h)/h, a large error at a hard edge near the apex)."""
-        return lit_interval(geo, self.position() if p is None else p, self.cones()[0], t_a, t_b)
+        ulp(t)/h in u = (t - t_h)/h, a large error at a hard edge near the apex). ``p``, ``cone``: as
+        the caller widened them (:meth:`wide_position`, :meth:`wide_cone`)."""
+        return lit_interval(geo, self.position() if p is None else p, self.cones()[0] if cone is None else cone,
+                            t_a, t_b)
 
     def spec(self, mm: "MediumModel", d, wavelengths, active=True, width: int = 1,
              degree: Optional[int] = None, reduced: bool = True, transmit=None, crossings=None) -> LightSpec:

@@ -200,14 +200,14 @@ class AnalyticBase(mi.SamplingIntegrator):
             vis = self.occluders_of(lm).visible(x, dr.detach(lm.position()), ok)
         return dr.select(vis, value, 0.0)
 
-    def lit_pieces(self, lm, o, d, t_in, t_out, mask, sampler, p=None):
+    def lit_pieces(self, lm, o, d, t_in, t_out, mask, sampler, p):
         """The parts of [t_in, t_out] (the light's cone interval) that light ``lm`` reaches past the
         scene's occluders, as ``[(mask, t_in, t_out), ...]`` over the whole batch: one piece without
         occluders; else the lit intervals of :func:`shadows.lit_intervals`: closed form for convex
         occluders, differentiable in the light's pose (the moving shadow edges are part of the
         derivative); sampled visibility, jittered by one sampler dimension, for the rest (detached:
-        the motion of those edges is not differentiated). ``p``: the light's position as the caller
-        widened it (``LightModel.wide_position``)."""
+        the motion of those edges is not differentiated). ``p``: the light's position for the batch
+        (``LightModel.wide_position``)."""
         if not self.shadowed(lm):
             return [(mask, t_in, t_out)]
         F = type(o.x)
@@ -215,8 +215,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         sampled = occ.sampled is not None
         xi = sampler.next_1d(mask) if sampler is not None and sampled else F(0.5)
         iv = shadows.lit_intervals(occ, dr.detach(o), dr.detach(d), t_in, t_out,
-                                   lm.position() if p is None else p, xi, self.shadow_samples,
-                                   self.shadow_refine, mask)
+                                   p, xi, self.shadow_samples, self.shadow_refine, mask)
         dr.eval(iv.t_in, iv.t_out, iv.lit)
         return [(mask & lit, a, b) for a, b, lit in zip(iv.t_in, iv.t_out, iv.lit)]
 
@@ -332,6 +331,8 @@ class AnalyticBase(mi.SamplingIntegrator):
     #: the radiance's value is read (False only while a derivative pass traces a segment whose
     #: radiance nothing multiplies by a differentiated factor, see :meth:`_derivatives_only`)
     values_read = True
+    #: inside :meth:`_derivatives_only`
+    _value_free = False
 
     @contextlib.contextmanager
     def _derivatives_only(self):
@@ -425,7 +426,7 @@ class AnalyticBase(mi.SamplingIntegrator):
             if not mm.lights:
                 continue
             in_m = active & (medium == mi.MediumPtr(mm.medium))
-            self.values_read = not getattr(self, "_value_free", False) or dr.grad_enabled(T_cam)
+            self.values_read = not self._value_free or dr.grad_enabled(T_cam)
             Ls = self.segment_radiance(mm, ray.o, ray.d, mi.Float(0.0), t_end,
                                        ray.wavelengths, in_m, sampler)
             L[in_m] += T_cam * mi.Spectrum(Ls)

@@ -316,11 +316,11 @@ class LightModel:
         cutoff, beam = self.spot_angles_opaque()
         return spot_cones(self.spot_axis(), dr.cos(cutoff), dr.cos(beam), self.has_beam_edge)
 
-    def geometry(self, o, d, p=None):
+    def geometry(self, o, d, p):
         """The core's closest-approach :class:`~mitsuba_airlight.core.geometry.Geometry` of the rays
         and this light: built once per ray batch, for :meth:`lit_interval` and the light bound.
-        ``p``: the light's position as the caller widened it (:meth:`wide_position`)."""
-        return Geometry.of(o, d, self.position() if p is None else p)
+        ``p``: the light's position for the batch (:meth:`wide_position`)."""
+        return Geometry.of(o, d, p)
 
     def wide_position(self, width: int):
         """The light's position for ``width`` rays: widened once by :func:`broadcast` where it is
@@ -332,22 +332,21 @@ class LightModel:
 
     def wide_cone(self, width: int):
         """The spot's lit cone (:meth:`cones`' first; None for a point light) for ``width`` rays, its
-        axis widened once where the pose is differentiated, as :meth:`wide_position` (the street's
-        lamp's ``to_world``: 55 reductions in dr.backward, 3 with the albedo alone)."""
+        axis widened once where the pose is differentiated, as :meth:`wide_position` (spot_floor's
+        ``to_world``: 10 reductions over the rays in dr.backward, 4 widened, 3 with the albedo alone)."""
         cone = self.cones()[0]
         if cone is None or not dr.grad_enabled(cone.axis):
             return cone
         return Cone(broadcast(cone.axis, width), cone.cos_angle)
 
-    def lit_interval(self, geo, t_a, t_b, p=None, cone=None):
+    def lit_interval(self, geo, t_a, t_b, p, cone):
         """The part of [t_a, t_b] the light reaches: a spot's cutoff cone (one interval, the cone
         being convex); the whole segment for a point light. Solved by the core relative to the light's
         closest point (``geo``: :meth:`geometry`), so it stays accurate far from the origin and for rays
         grazing the apex; a spot's ends come back in double precision (a float32 t ~ |p - o| is off by
-        ulp(t)/h in u = (t - t_h)/h, a large error at a hard edge near the apex). ``p``, ``cone``: as
-        the caller widened them (:meth:`wide_position`, :meth:`wide_cone`)."""
-        return lit_interval(geo, self.position() if p is None else p, self.cones()[0] if cone is None else cone,
-                            t_a, t_b)
+        ulp(t)/h in u = (t - t_h)/h, a large error at a hard edge near the apex). ``p``, ``cone``: the
+        light's position and lit cone for the batch (:meth:`wide_position`, :meth:`wide_cone`)."""
+        return lit_interval(geo, p, cone, t_a, t_b)
 
     def spec(self, mm: "MediumModel", d, wavelengths, active=True, width: int = 1,
              degree: Optional[int] = None, reduced: bool = True, transmit=None, crossings=None) -> LightSpec:

@@ -37,7 +37,7 @@ the difference to the full kernel:
   (``k eps``, graded from the peak rather than from the segment's end, as before issue 15's last
   session); a slightly different image (the same fit error bound, README degree table);
 * ``weights by Taylor``: the same image to float32 rounding, the series region's weights by their Taylor
-  series truncated at 10 terms (:func:`angular.taylor_truncated`) instead of the degree-6 Chebyshev
+  series truncated at 10 terms (:func:`angular.taylor_set`) instead of the degree-6 Chebyshev
   interpolants (:func:`angular.series_coefficients`);
 * ``closest point by e1_scaled``: the same image to float32 rounding, S(H(1+i)) at the closest point
   by ``special.e1_scaled`` instead of ``special.e1_scaled_diagonal`` (region [A1]);
@@ -146,8 +146,7 @@ def main(argv=None) -> int:
         # ... and the series region's weights by their truncated Taylor series (10 terms) instead of
         # the degree-6 Chebyshev interpolants
         ("weights by Taylor", {"type": "airlight"},
-         [(angular, "series_coefficients",
-           lambda K, double=False: angular.taylor_truncated(K, 2.0 ** (-55 if double else -26)))]),
+         [(angular, "series_coefficients", angular.taylor_set)]),
         # ... and S(H(1+i)) at the closest point by the general complex E1 (region [A]'s arctangent
         # and complex Horner) instead of special.e1_scaled_diagonal's real polynomials
         ("closest point by e1_scaled", {"type": "airlight"},

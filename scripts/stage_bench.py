@@ -11,7 +11,7 @@ execution time (Dr.Jit's kernel history, no tracing) is reported as median and m
 
 * the product weights at K = 6 in the series region (x in (0, 0.4), hg_halo's pieces: x <= 0.34):
   ``angular.product_weights`` with the degree-6 Chebyshev set (shipped), with the Taylor series
-  truncated at 10 terms (``angular.taylor_truncated``, before), and by the Bessel moments;
+  truncated at 10 terms (``angular.taylor_set``, before), and by the Bessel moments;
 * S(H(1+i)), the closest point's E1: ``special.e1_scaled_diagonal`` (shipped) against
   ``special.e1_scaled(H + iH)`` (before), for H in (0, 0.4) (region [A1]) and in (0.5, 4.5) ([B]);
 * the real s(x) = e^x E1(x) (J_e's terms): its regions [A] and [B] under a symbolic ``if``
@@ -43,9 +43,6 @@ def main(argv=None) -> int:
 
     shipped = angular.series_coefficients
 
-    def taylor(K, double=False):
-        return angular.taylor_truncated(K, 2.0 ** (-55 if double else -26))
-
     def weights(coefficients):
         def run(x):
             angular.series_coefficients = coefficients
@@ -74,7 +71,7 @@ def main(argv=None) -> int:
         return run
 
     cases = [("weights, Chebyshev degree 6", weights(shipped), 0.0, 0.4),
-             ("weights, Taylor 10 terms", weights(taylor), 0.0, 0.4),
+             ("weights, Taylor 10 terms", weights(angular.taylor_set), 0.0, 0.4),
              ("weights, Bessel moments", moments, 0.0, 0.4),
              ("S(H(1+i)) diagonal, H < 0.4", diagonal, 0.0, 0.4),
              ("S(H(1+i)) e1_scaled, H < 0.4", general, 0.0, 0.4),

@@ -250,6 +250,14 @@ def taylor_truncated(K: int, tol: float) -> np.ndarray:
     raise ValueError(f"series region: no order below {t.shape[1] - 1} for K = {K}")
 
 
+def taylor_set(K: int, double: bool = False) -> np.ndarray:
+    r"""The series region's coefficients as they were before the Chebyshev fit (the "Taylor set" of
+    the accuracy statements above): :func:`taylor_truncated` to :math:`2^{-26}` (``double``:
+    :math:`2^{-55}`, what float64 kernels still use), with the signature of
+    :func:`series_coefficients` (the benchmark scripts swap one for the other)."""
+    return taylor_truncated(K, 2.0 ** (-55 if double else -26))
+
+
 #: the float32 set's approximation error bound, times sum_j w_j = 2: far below float32's rounding of
 #: the Horner sum (~3e-8 of sum |W_j|), so the set's error is that rounding
 SERIES_TOL32 = 2.0 ** -28
@@ -267,7 +275,7 @@ def series_coefficients(K: int, double: bool = False) -> np.ndarray:
     truncated where its tail bound :math:`\max_j \sum_{m > M} |t_{jm}|\,X^m` is below
     :math:`2^{-55} \cdot 2` (M = 17)."""
     if double:
-        return taylor_truncated(K, 2.0 ** -55)
+        return taylor_set(K, double=True)
     t = _taylor_coefficients(K)
     P = np.polynomial
     xs = np.linspace(0.0, SERIES_X, 4097)

@@ -180,6 +180,7 @@ def prepare_frame_traverses_each_plugin_once():
     def counting(plugin):
         seen[id(plugin)] += 1
         return real(plugin)
+    model_params._LIVE.clear()          # (the render above kept its traversals: count them afresh)
     model_params.mi.traverse = counting
     try:
         with integ.prepare_frame(scene) as key:

@@ -155,6 +155,98 @@ def test_reads_parameters_at_render_time():
     assert np.allclose(b, 0.5 * a, rtol=1e-5)
 
 
+def test_traversals_kept_across_renders_read_current_values():
+    """The model's traversals of C++ plugins are kept across renders (``params.traverse``): a second
+    render traverses none of the spot, the medium or its phase function, and yet renders what a
+    scene loaded with the changed values renders, for changes made through another traversal (the
+    spot's intensity and pose, sigma_t, HG g). A Python plugin's traversal, whose parameters are
+    held by value, is not kept."""
+    from mitsuba_airlight.model import params as model_params
+    scene = load("spot_floor", {"type": "airlight"})
+    mi.render(scene, spp=1, seed=0)
+    real, seen = model_params.mi.traverse, []
+    model_params.mi.traverse = lambda plugin: seen.append(plugin.class_name()) or real(plugin)
+    try:
+        mi.render(scene, spp=1, seed=0)
+    finally:
+        model_params.mi.traverse = real
+    assert not {"SpotLight", "HomogeneousMedium", "HGPhaseFunction"} & set(seen), seen
+    moved = T().look_at([0.2, 1.4, 0.1], [-0.2, -1, 0], [0, 0, 1])
+    p = mi.traverse(scene)
+    p["spot.intensity.value"] = 5.0
+    p["spot.to_world"] = mi.Transform4f(moved)
+    p["fog.sigma_t.value.value"] = mi.Color3f(0.3, 0.35, 0.4)
+    p["fog.phase_function.g"] = -0.4
+    p.update()
+    got = np.asarray(mi.render(scene, spp=1, seed=0))
+    d = SCENES["spot_floor"]()
+    d["spot"].update(intensity=5.0, to_world=moved)
+    d["fog"].update(sigma_t={"type": "rgb", "value": [0.3, 0.35, 0.4]}, phase={"type": "hg", "g": -0.4})
+    want = np.asarray(mi.render(mi.load_dict({"type": "scene", **d, "integrator": {"type": "airlight"}}),
+                                spp=1, seed=0))
+    assert want.max() > 0 and np.allclose(got, want, rtol=1e-5, atol=1e-7 * want.max())
+
+    class ByValue(mi.BSDF):
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            self.k = mi.Float(0.5)
+
+        def traverse(self, callback):
+            callback.put("k", self.k, mi.ParamFlags.Differentiable)
+
+    mi.register_bsdf("airlight_test_by_value", lambda props: ByValue(props))
+    plugin = mi.load_dict({"type": "airlight_test_by_value"})
+    assert model_params.traverse(plugin) is not model_params.traverse(plugin)
+    assert model_params.traverse(scene.emitters()[0]) is model_params.traverse(scene.emitters()[0])
+
+
+@pytest.mark.parametrize("name, reverse", [("hg_0.7", True), ("spot_floor", False)])
+def test_unchanged_frame_reads_nothing_back(name, reverse, monkeypatch):
+    """A frame whose parameters are the Dr.Jit variables of the last frame reads nothing back to the
+    host (``params.host``: the model's validation, host values, light cones and occluders read each
+    variable once), in the primal and (``reverse``) in the reverse pass of ``mi.render(scene,
+    params)``: the integrator's own steps run with Dr.Jit's synchronization forbidden, which raises
+    at any read. (Mitsuba's render itself may synchronize where the scene has shapes, and a spot's
+    derivative pass compacts its rays per light, reading their count: by design.)"""
+    from mitsuba_airlight.integrators.common import AnalyticBase
+    scene = load(name, {"type": "airlight"})
+    params = mi.traverse(scene)
+    key = "fog.albedo.value.value"
+    dr.enable_grad(params[key])
+    params.update()
+    forbid = [False]
+
+    def forbidding(step):
+        def run(*args, **kwargs):
+            with dr.scoped_set_flag(dr.JitFlag.ForbidSynchronization, forbid[0]):
+                return step(*args, **kwargs)
+        return run
+    for step in ("model", "_refresh_occluders", "sample") + (("render_backward",) if reverse else ()):
+        monkeypatch.setattr(AnalyticBase, step, forbidding(getattr(AnalyticBase, step)))
+    for forbid[0] in (False, True):
+        img = mi.render(scene, params, spp=1, seed=0)
+        forbid[0] = forbid[0] and reverse
+        dr.backward(dr.mean(img))
+        grad = dr.grad(params[key])
+        dr.eval(img, grad)
+        assert np.all(np.isfinite(np.asarray(img))) and np.all(np.asarray(grad) > 0)   # brighter with albedo
+        dr.clear_grad(params[key])
+
+
+def test_host_reads_follow_writes_in_place():
+    """A value read back once per variable (``scene._values``) is not stale after the array is written
+    in place: the read holds the variable, so Dr.Jit copies before the write."""
+    from mitsuba_airlight.model.scene import _values
+    x = mi.Float([0.2, 0.4, 0.6])
+    dr.eval(x)
+    assert list(_values(x)) == pytest.approx([0.2, 0.4, 0.6])
+    x[1] = 0.9
+    dr.scatter(x, mi.Float(0.7), mi.UInt32(2))
+    assert list(_values(x)) == pytest.approx([0.2, 0.9, 0.7])
+    lit = mi.Float(0.25)
+    assert _values(lit)[0] == 0.25 and _values(mi.Float(0.5))[0] == 0.5
+
+
 @pytest.mark.parametrize("g", [0.0, -0.0])
 def test_hg_with_g_zero_takes_the_exact_isotropic_path(g):
     """HG at g = 0 is the isotropic phase: same image as the isotropic plugin, bit for bit (the exact

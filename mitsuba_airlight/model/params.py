@@ -1,12 +1,17 @@
-"""Scene parameters as the model reads them: ``mi.traverse`` once per plugin and render.
+"""Scene parameters as the model reads them: ``mi.traverse`` once per plugin.
 
-A traversal costs ~60 us of Python, and one frame of the lighthouse asked for 52 (the model reads
-each light's and medium's current parameters wherever it needs them). Inside :func:`one_render`
-(one ``render`` call, in which no parameter changes) :func:`traverse` reuses them; outside it, every
-call traverses again (``params.update()`` may have changed the values).
+A traversal costs 35-270 us of Python (a scene's the most), and one frame of the lighthouse asked for
+52 (the model reads each light's and medium's current parameters wherever it needs them). The
+parameters of Mitsuba's C++ plugins are handles that read the plugin's current value at every access
+(``params.update()`` through another traversal shows through them), so :func:`traverse` keeps those
+across renders: point_fog's frame traversed 3 plugins for ~0.4 ms. A traversal with a parameter held
+by value (a Python plugin's) is reused only inside :func:`one_render` (one ``render`` call, in which
+no parameter changes); outside it such a plugin is traversed again at every call.
 
-Across renders, what the model derives on the host from a plugin's geometry (a mesh's convex pieces,
-a shape's covering balls) is kept while the values it was derived from are unchanged (:class:`Kept`).
+Parameter values read back to the host (:func:`host`, :func:`host_matrix`) are read once per Dr.Jit
+variable: a frame whose parameters are the variables of the last frame reads nothing back. Across
+renders, what the model derives on the host from a plugin's geometry (a mesh's convex pieces, a
+shape's covering balls) is kept while the values it was derived from are unchanged (:class:`Kept`).
 
 Imports Mitsuba only (the model's modules build on it).
 """
@@ -16,22 +21,44 @@ import contextlib
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 #: what one render (:func:`one_render`) keeps: ``mi.traverse`` of each plugin (id -> (plugin,
 #: parameters)) and :func:`per_render` values; None outside a render, where every call traverses
 #: again (``params.update()`` may have changed the values)
 _TRAVERSED = None
 
+#: traversals whose every parameter is a live handle (id -> (plugin, parameters)), kept across renders;
+#: the plugins are held (their ids are not reused while kept), at most _LIVE_LIMIT of them (then all
+#: are dropped: scenes come and go)
+_LIVE = {}
+_LIVE_LIMIT = 64
+
+
+def _reads_live(params) -> bool:
+    """Every parameter of a traversal read through a handle (``value_type`` set: C++ plugins), none
+    held by value as it was at the traversal (a Python plugin's ``callback.put``)."""
+    return all(entry[1] is not None for entry in params.properties.values())
+
 
 def traverse(plugin):
-    """``mi.traverse(plugin)``, once per plugin and render inside :func:`one_render` (a traversal costs
-    ~60 us of Python, and a frame of the lighthouse asked for 52 of them)."""
-    if _TRAVERSED is None:
-        return mi.traverse(plugin)
-    hit = _TRAVERSED.get(id(plugin))
-    if hit is None or hit[0] is not plugin:
-        hit = _TRAVERSED[id(plugin)] = (plugin, mi.traverse(plugin))
-    return hit[1]
+    """``mi.traverse(plugin)``: once per plugin where its parameters are live handles, else once per
+    plugin and render inside :func:`one_render`. Callers read the parameters; they do not set them."""
+    hit = _LIVE.get(id(plugin))
+    if hit is not None and hit[0] is plugin:
+        return hit[1]
+    if _TRAVERSED is not None:
+        hit = _TRAVERSED.get(id(plugin))
+        if hit is not None and hit[0] is plugin:
+            return hit[1]
+    params = mi.traverse(plugin)
+    if _reads_live(params):
+        if len(_LIVE) >= _LIVE_LIMIT:
+            _LIVE.clear()
+        _LIVE[id(plugin)] = (plugin, params)
+    elif _TRAVERSED is not None:
+        _TRAVERSED[id(plugin)] = (plugin, params)
+    return params
 
 
 @contextlib.contextmanager
@@ -60,6 +87,55 @@ def per_render(owner, key, make):
         hit = (owner, make())
         if not dr.flag(dr.JitFlag.SymbolicScope):
             _TRAVERSED[k] = hit
+    return hit[1]
+
+
+#: host reads kept per Dr.Jit variable: index -> (the array, its values). The array is held, so its
+#: index is not reused and Dr.Jit copies it before any write (a variable referenced twice is never
+#: written in place): the values of a kept index cannot have changed. At most _READ_LIMIT arrays
+#: (then all are dropped) of at most _READ_WIDTH entries (a large mesh's buffers, read for its
+#: covering balls, are read every time: kept, a mesh animated frame by frame would pile them up)
+_READ = {}
+_READ_LIMIT = 1024
+_READ_WIDTH = 8192
+
+
+def host(x) -> np.ndarray:
+    """The values of a Dr.Jit array (a static array or matrix component by component), flat, in its
+    own dtype, read-only. An evaluated or literal variable is read back once: a read waits for the
+    kernels in flight (a derivative pass's validation waited for the primal kernel of
+    ``mi.render(scene, params)``), and reading a colour whole packed it in a kernel of its own.
+    Lazy variables are evaluated together first, then read once each."""
+    comps = _components(dr.detach(x))
+    lazy = [c for c in comps if c.state not in (dr.VarState.Evaluated, dr.VarState.Literal)]
+    if lazy:
+        dr.eval(lazy)
+    return np.concatenate([_read(c) for c in comps]) if len(comps) > 1 else _read(comps[0])
+
+
+def host_matrix(m) -> np.ndarray:
+    """A width-1 ``Matrix4f`` (e.g. a ``to_world``'s ``.matrix``) as a 4x4 float64 array (:func:`host`)."""
+    return np.asarray(host(m), dtype=np.float64).reshape(4, 4)
+
+
+def _components(x) -> list:
+    """The one-level JIT arrays of ``x``, row by row."""
+    if dr.depth_v(x) <= 1:
+        return [x]
+    return [c for row in x for c in _components(row)]
+
+
+def _read(x) -> np.ndarray:
+    if dr.width(x) > _READ_WIDTH:
+        return np.atleast_1d(np.asarray(x.numpy())).ravel()
+    hit = _READ.get(x.index)
+    if hit is None:
+        if len(_READ) >= _READ_LIMIT:
+            _READ.clear()
+        held = type(x)(x)           # (reading a literal evaluates the array read into a new variable)
+        values = np.atleast_1d(np.asarray(x.numpy())).ravel()
+        values.setflags(write=False)
+        hit = _READ[held.index] = (held, values)
     return hit[1]
 
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from mitsuba_airlight.core import angular
 from mitsuba_airlight.model.lanes import Packed, stacked
-from mitsuba_airlight.model.params import one_render, per_render, traverse
+from mitsuba_airlight.model.params import host, host_matrix, one_render, per_render, traverse
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
 from mitsuba_airlight.core.geometry import Geometry
@@ -42,11 +42,11 @@ def _name(obj) -> str:
 
 
 def _values(x) -> np.ndarray:
-    """A parameter's values on the host. A colour is read component by component: its ``numpy()``
-    packs the components in a kernel of its own, launched (and waited for) mid-trace at every frame."""
+    """A parameter's values on the host, float64, flat, read-only (Dr.Jit arrays by
+    :func:`params.host`: once per variable)."""
     try:
-        if dr.is_array_v(x) and dr.depth_v(x) == 2 and not dr.is_tensor_v(x):
-            return np.concatenate([_values(c) for c in x])
+        if dr.is_jit_v(x) and not dr.is_tensor_v(x):
+            return np.asarray(host(x), dtype=float)
         return np.atleast_1d(np.asarray(dr.detach(x).numpy() if hasattr(x, "numpy") else x, dtype=float)).ravel()
     except Exception:
         return np.atleast_1d(np.asarray(x, dtype=float)).ravel()
@@ -494,20 +494,17 @@ def phase_fn(phase, d, wavelengths, active=True):
 
 
 def host_cones(lights) -> list:
-    """:meth:`LightModel.host_cone` of each of ``lights``, read in one batch (two kernels, not two per
-    light)."""
-    if not lights:
-        return []
-    ps = np.array(stacked([lm.position() for lm in lights]), dtype=float).reshape(3, -1)
-    spots = [lm for lm in lights if lm.is_spot]
-    axes = np.array(stacked([lm.spot_axis() for lm in spots]), dtype=float).reshape(3, -1) if spots else None
-    out, k = [], 0
-    for j, lm in enumerate(lights):
-        if lm.is_spot:
-            out.append((ps[:, j], axes[:, k], lm.spot_angles()[0]))
-            k += 1
-        else:
-            out.append((ps[:, j], None, None))
+    """:meth:`LightModel.host_cone` of each of ``lights``: from the parameters read on the host
+    (:func:`params.host`, once per variable: nothing is read back while the lights keep their
+    variables), in float64 (a spot: its ``to_world``'s translation, and its z axis normalized)."""
+    out = []
+    for lm in lights:
+        p = lm.params()
+        if not lm.is_spot:
+            out.append((np.asarray(host(p["position"]), dtype=float), None, None))
+            continue
+        m = host_matrix(p["to_world"].matrix)
+        out.append((m[:3, 3].copy(), m[:3, 2] / np.linalg.norm(m[:3, 2]), lm.spot_angles()[0]))
     return out
 
 

@@ -52,7 +52,7 @@ import mitsuba as mi
 import numpy as np
 
 from mitsuba_airlight.core.dual import _sort
-from mitsuba_airlight.model.params import Kept, traverse
+from mitsuba_airlight.model.params import Kept, host, host_matrix, traverse
 
 #: coplanarity and convexity tolerance, as a fraction of the shape's bounding-box diagonal: Mitsuba's
 #: meshes store float32 vertices (relative rounding 6e-8), and a face bent by more than 1e-5 of the
@@ -369,8 +369,8 @@ def convex_of(shape) -> list[ConvexShape] | None:
         return [tube] if tube is not None else None
     if not shape.is_mesh():
         return None
-    v = np.array(shape.vertex_positions_buffer(), dtype=np.float64).reshape(-1, 3)
-    tri = np.array(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)
+    v = np.asarray(host(shape.vertex_positions_buffer()), dtype=np.float64).reshape(-1, 3)
+    tri = np.asarray(host(shape.faces_buffer()), dtype=np.int64).reshape(-1, 3)
     if len(tri) == 0 or len(tri) > MAX_TRIANGLES:
         return None
     # the occluders are read again at every frame (params.update() may move them): a mesh whose
@@ -449,8 +449,7 @@ def _convex_piece(v, tri, merged, name, shape) -> ConvexShape | None:
 
 
 def _sphere_of(shape, name):
-    to_world = traverse(shape)["to_world"]
-    m = np.array(to_world.matrix, dtype=np.float64).reshape(4, 4)
+    m = host_matrix(traverse(shape)["to_world"].matrix)
     axes = np.linalg.norm(m[:3, :3], axis=0)
     if np.ptp(axes) > 1e-6 * axes.max():      # an ellipsoid: not handled here
         return None
@@ -462,7 +461,7 @@ def tube_of(shape, name=None, m=None):
     :class:`ConvexShape`, or None when its transform is not a rotation with a uniform radius scale;
     ``m``: its to_world matrix when already read."""
     if m is None:
-        m = np.array(traverse(shape)["to_world"].matrix, dtype=np.float64).reshape(4, 4)
+        m = host_matrix(traverse(shape)["to_world"].matrix)
     ex, ey, ez = m[:3, 0], m[:3, 1], m[:3, 2]
     r, length = float(np.linalg.norm(ex)), float(np.linalg.norm(ez))
     if r <= 0 or length <= 0 or abs(float(np.linalg.norm(ey)) - r) > 1e-6 * r or \

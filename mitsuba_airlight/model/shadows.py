@@ -56,8 +56,8 @@ import numpy as np
 from mitsuba_airlight.core.geometry import Geometry
 from mitsuba_airlight.errors import SceneError
 from mitsuba_airlight.model import shadow_volumes
-from mitsuba_airlight.model.lanes import compacted, stacked
-from mitsuba_airlight.model.params import Kept, traverse
+from mitsuba_airlight.model.lanes import compacted
+from mitsuba_airlight.model.params import Kept, host, host_matrix, traverse
 
 #: the segment's end points are tested this fraction of the angle range inside the segment: a segment
 #: ending on a surface would otherwise test visibility from the surface itself
@@ -217,13 +217,11 @@ def covering_balls(shapes, tubes: bool = False) -> list:
     holds its surface (a triangle each for a mesh, a chain along the axis for a cylinder, a sphere
     itself, a disk's bounding ball; any other shape's bounding box ball), and for a cylinder with
     ``tubes`` its 'tube' :class:`~shadow_volumes.ConvexShape` (None otherwise). The analytic shapes'
-    transforms are read in one batch (a Matrix4f read alone launches a kernel: one per shape and
-    light made the street's frame 1.2k launches)."""
+    transforms are read component by component, once per variable (:func:`params.host_matrix`: a
+    Matrix4f read whole packs it in a kernel of its own, one per shape and light made the street's
+    frame 1.2k launches)."""
     analytic = [s for s in shapes if not s.is_mesh() and s.class_name() in ("Cylinder", "Disk", "Sphere")]
-    mats = {}
-    if analytic:
-        both = np.array(stacked([traverse(s)["to_world"].matrix for s in analytic]), dtype=float)
-        mats = {id(s): both[..., j] for j, s in enumerate(analytic)}
+    mats = {id(s): host_matrix(traverse(s)["to_world"].matrix) for s in analytic}
     out = []
     for s in shapes:
         m = mats.get(id(s))
@@ -244,8 +242,8 @@ _COVERS = Kept(1024)
 def _balls_of(shape, m):
     name = shape.class_name()
     if shape.is_mesh():
-        v = np.array(shape.vertex_positions_buffer(), dtype=float).reshape(-1, 3)
-        tri = v[np.array(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)]
+        v = np.asarray(host(shape.vertex_positions_buffer()), dtype=float).reshape(-1, 3)
+        tri = v[np.asarray(host(shape.faces_buffer()), dtype=np.int64).reshape(-1, 3)]
         c = tri.mean(axis=1)
         return c, np.max(np.linalg.norm(tri - c[:, None, :], axis=2), axis=1)
     if m is not None:

@@ -12,6 +12,7 @@ from mitsuba_airlight.model.scene import (SceneError, broadcast, light_spec, med
                                           spectrum_channels, spectrum_from_channels, stack_lights)
 from mitsuba_airlight.integrators.common import AnalyticBase
 from mitsuba_airlight.model.lanes import Packed, compacted as _compacted, loop_sum
+from mitsuba_airlight.model.params import Kept
 
 
 def _stacked(pieces, n):
@@ -240,8 +241,7 @@ class AirlightIntegrator(AnalyticBase):
         beam_edge = lights[0].has_beam_edge
         stack = stack_lights(lights, wavelengths)
         convex = occ.convex if occ is not None else []
-        setups = Packed([c.setup(stack.p) for c in convex])
-        dr.eval(setups.flat)
+        setups = _occluder_setups(stack, convex)
 
         def light(i):
             prm = stack.gather(i)
@@ -322,6 +322,23 @@ class AirlightIntegrator(AnalyticBase):
                        transmit=self._model.path_factor(lm, mm, wavelengths) if through else None,
                        crossings=self._model.path_kinks(lm) if through else None)
         return spectrum_from_channels(dual.radiance(med, spec.lit(o, d, intervals)))
+
+
+#: the occluders' setups per light stack, kept while the stack and the occluders are (a stack is
+#: kept while its lights keep their parameters: ``scene.stack_lights``)
+_SETUPS = Kept()
+
+
+def _occluder_setups(stack, convex):
+    """The closed-form occluders' per-light setups (``ConvexShape.setup``) for a light stack, packed
+    and evaluated: one kernel, made again only where the stack or an occluder changed."""
+    def make():
+        setups = Packed([c.setup(stack.p) for c in convex])
+        dr.eval(setups.flat)
+        return convex, setups
+    if dr.flag(dr.JitFlag.SymbolicScope) or dr.flag(dr.JitFlag.FreezingScope):
+        return make()[1]
+    return _SETUPS.get(stack, tuple(id(c) for c in convex), make)[1]
 
 
 def _sum_pieces(pieces, reach, integrate):

@@ -19,7 +19,7 @@ from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.lanes import loop_sum
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
                                           _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
-from mitsuba_airlight.model.params import Kept, one_render, traverse
+from mitsuba_airlight.model.params import Kept, kept_unchanged, one_render, traverse
 
 #: a scene without shapes passes its segments' end t = inf as a literal (see ``sample``), so that the
 #: trace folds what only bounded segments need (``scripts/kernel_profile.py``, variant ``ends traced``)
@@ -88,21 +88,31 @@ class AnalyticBase(mi.SamplingIntegrator):
 
     def _refresh_occluders(self):
         """Read the convex occluders' geometry again (before tracing: ``params.update()`` may have
-        moved them, and a host read inside a trace would change it)."""
+        moved them, and a host read inside a trace would change it), unless the occluders and the
+        lights have the parameters they had at the last refresh (``params.kept_unchanged``)."""
         self._fresh = True
         if self._occluders is not None and self._occluders.any:
-            self._occluders = self._occluders.refreshed()
-            now = self._occluders.rest_now()
-            # each light's share, again only where the light or an occluder moved (the street's 16
-            # lamps took 27 ms of host work per frame): keyed on the host geometry it is made of
-            # (the kept value holds the occluders: their id is not reused while it is kept)
-            shapes = np.concatenate([np.ravel(a) for balls, _ in now for a in balls]).tobytes() if now else b""
-            kept = self.__dict__.setdefault("_for_light_kept", Kept())
             occ = self._occluders
-            self._light_occluders = {
-                id(lm): kept.get(lm, (id(occ), _cone_key(cone), shapes),
-                                 lambda cone=cone: (occ, occ.for_light(*cone, rest_now=now)))[1]
-                for lm, cone in zip(self._model.lights, self._model.host_cones())}
+            plugins = list(dict.fromkeys([c.shape for c in occ.convex] + list(occ.rest or []))) + \
+                [lm.emitter for lm in self._model.lights]
+            # (kept on the integrator: a module-level store would hold every scene it rendered)
+            kept = self.__dict__.setdefault("_refreshed_kept", Kept(limit=1))
+            self._occluders, self._light_occluders = kept_unchanged(
+                kept, self._model, plugins, lambda: self._occluders_now(occ))
+
+    def _occluders_now(self, occ):
+        """(``occ`` refreshed, each light's share of it): :meth:`_refresh_occluders`' work."""
+        occ = occ.refreshed()
+        now = occ.rest_now()
+        # each light's share, again only where the light or an occluder moved (the street's 16
+        # lamps took 27 ms of host work per frame): keyed on the host geometry it is made of
+        # (the kept value holds the occluders: their id is not reused while it is kept)
+        shapes = np.concatenate([np.ravel(a) for balls, _ in now for a in balls]).tobytes() if now else b""
+        kept = self.__dict__.setdefault("_for_light_kept", Kept())
+        shares = {id(lm): kept.get(lm, (id(occ), _cone_key(cone), shapes),
+                                   lambda cone=cone: (occ, occ.for_light(*cone, rest_now=now)))[1]
+                  for lm, cone in zip(self._model.lights, self._model.host_cones())}
+        return occ, shares
 
     def prepare_frame(self, scene):
         """A context for one frame traced without reading anything back to the host (``dr.freeze``

@@ -156,3 +156,40 @@ class Kept:
                 self._kept.clear()
             hit = self._kept[id(owner)] = (owner, key, make())
         return hit[2]
+
+
+def state(plugins):
+    """What the parameters of ``plugins`` are, as a hashable key, and the arrays it names: each Dr.Jit
+    array's variables (their indices, and whether each is differentiated here: ``dr.grad_enabled``
+    sees ``dr.suspend_grad``) and any other value as it is. Equal keys, equal parameters (the arrays
+    are held with the key: their indices are not reused, and a held variable is not written in place:
+    :data:`_READ`). None where a plugin's traversal holds a parameter by value (a Python plugin's)."""
+    key, held = [], []
+    for plugin in plugins:
+        params = traverse(plugin)
+        if not _reads_live(params):
+            return None
+        for name, (handle, kind, node, _) in params.properties.items():
+            value = params.get_property(handle, kind, node)
+            value = getattr(value, "matrix", value)         # (a transform: its matrix)
+            if not dr.is_array_v(value):
+                key.append((name, value))
+                continue
+            comps = _components(value)
+            held += comps
+            key.append((name,) + tuple((c.index, dr.grad_enabled(c)) for c in comps))
+    return tuple(key), held
+
+
+def kept_unchanged(kept: "Kept", owner, plugins, make, extra=()):
+    """``make()``, or the value ``kept`` holds for ``owner``, made when the parameters of ``plugins``
+    were the ones they are now (:func:`state`; ``extra``: more of the key). Not in a symbolic scope
+    (a variable made there may not be used outside it) nor in a ``dr.freeze`` recording (which may not
+    use arrays made before it), where it is ``make()``."""
+    if dr.flag(dr.JitFlag.SymbolicScope) or dr.flag(dr.JitFlag.FreezingScope):
+        return make()
+    now = state(plugins)
+    if now is None:
+        return make()
+    key, held = now
+    return kept.get(owner, (key, tuple(extra)), lambda: (held, make()))[1]

@@ -24,7 +24,7 @@ import numpy as np
 
 from mitsuba_airlight.core import angular
 from mitsuba_airlight.model.lanes import Packed, stacked
-from mitsuba_airlight.model.params import host, host_matrix, one_render, per_render, traverse
+from mitsuba_airlight.model.params import Kept, host, host_matrix, kept_unchanged, one_render, per_render, traverse
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
 from mitsuba_airlight.core.geometry import Geometry
@@ -63,8 +63,8 @@ def _host_value(fn):
     Dr.Jit recording (``dr.freeze``) may not read evaluated variables, and a held value is part of
     the recording's key (``AnalyticBase.prepare_frame``)."""
     def read(self):
-        if _HELD is None:
-            return fn(self)
+        if _HELD is None:               # (once per render: reading is cheap, but asked for often)
+            return per_render(self, ("host", fn.__name__), lambda: fn(self))
         key = (id(self), fn.__name__)
         if key not in _HELD:
             _HELD[key] = fn(self)
@@ -258,7 +258,8 @@ class LightModel:
         1, unmasked) and widened once (:func:`broadcast`). Made once per render (the volume and the
         surface light loops both stack every light: 16 emitter queries each on the street)."""
         if dr.size_v(wavelengths) == 0:        # (rgb and mono: no per-lane wavelengths to tell apart)
-            return per_render(self, ("light_params", width), lambda: self._light_params(wavelengths, width))
+            return per_render(self, ("light_params", width), lambda: kept_unchanged(
+                _LIGHT_PARAMS, self, [self.emitter], lambda: self._light_params(wavelengths, width), (width,)))
         return self._light_params(wavelengths, width)
 
     def _light_params(self, wavelengths, width: int):
@@ -432,11 +433,27 @@ def spot_cones(axis, cos_cutoff, cos_beam, beam_edge: bool):
     return Cone(axis, cos_cutoff), (Cone(axis, cos_beam) if beam_edge else None)
 
 
+#: each light's :meth:`LightModel.light_params` and each stack of them (:func:`stack_lights`), kept
+#: across renders while the lights' parameters are the same variables (``params.kept_unchanged``):
+#: the lighthouse's three lights were stacked three times a frame, 1.4 ms of its 21 ms of Python
+_LIGHT_PARAMS = Kept()
+_STACKS = {False: Kept(), True: Kept()}     # (per as_spots: a light is in one stack of each kind)
+
+
 def stack_lights(lights, wavelengths, as_spots: bool = False) -> LightParams:
     """The :class:`LightParams` of several lights of one kind stacked (one entry per light, evaluated
     in one kernel; read back per ray with :meth:`LightParams.gather`). ``as_spots``: point lights
-    enter as spots whose cone and beam are the whole sphere (falloff 1): a stack of any lights."""
+    enter as spots whose cone and beam are the whole sphere (falloff 1): a stack of any lights. Kept
+    while the lights keep their parameters (:data:`_STACKS`)."""
     prms = [lm.light_params(wavelengths) for lm in lights]
+    if dr.size_v(wavelengths) != 0 or dr.flag(dr.JitFlag.SymbolicScope) or dr.flag(dr.JitFlag.FreezingScope):
+        return _stacked_params(prms, as_spots)
+    # (the key names the light parameters it was stacked from, and the kept value holds them)
+    return _STACKS[as_spots].get(lights[0], tuple(id(q) for q in prms),
+                                 lambda: (prms, _stacked_params(prms, as_spots)))[1]
+
+
+def _stacked_params(prms, as_spots: bool) -> LightParams:
     if as_spots:
         whole = dr.opaque(mi.Float, math.pi)
         prms = [q if q.is_spot else LightParams(q.p, q.I0, mi.Vector3f(0, 0, 1), whole, whole) for q in prms]

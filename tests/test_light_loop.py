@@ -182,3 +182,40 @@ def test_packed_stacks_read_back_what_plain_gathers_read():
     g = mi.Float(tree[2])
     dr.enable_grad(g)
     assert Packed([g]).flat is None
+
+
+def test_light_stacks_and_occluders_kept_while_nothing_changes(monkeypatch):
+    """Across renders the lights' stacks (``scene.stack_lights``), the occluders' setups and the
+    occluders' refresh are made again only where a light's or an occluder's parameters changed
+    (``params.kept_unchanged``): an unchanged second frame stacks nothing and keeps the occluders, and
+    after a lamp's intensity and a pole's pose are changed through another traversal the image equals
+    that of a freshly loaded scene given the same changes."""
+    from mitsuba_airlight.model import scene as scene_model
+    made = []
+    real = scene_model._stacked_params
+    monkeypatch.setattr(scene_model, "_stacked_params", lambda *a: made.append(1) or real(*a))
+
+    def load():
+        return mi.load_file(str(SCENES / "street.xml"), res_x=12, res_y=12)
+
+    def change(scene):
+        p = mi.traverse(scene)
+        p["lamp_l3.intensity.value"] = p["lamp_l3.intensity.value"] * 3.0
+        pole = next(k for k in p.keys() if k.endswith("to_world") and p.properties[k][2].class_name() == "Cylinder")
+        p[pole] = mi.Transform4f().translate([0.4, 0.0, 0.0]) @ p[pole]
+        p.update()
+
+    scene = load()
+    integ = scene.integrator()
+    _render(scene, integ)
+    occ, shares = integ._occluders, integ._light_occluders
+    made.clear()
+    first = _render(scene, integ)
+    assert not made and integ._occluders is occ and integ._light_occluders is shares
+    change(scene)
+    got = _render(scene, integ)
+    assert made and integ._light_occluders is not shares
+    fresh = load()
+    change(fresh)
+    want = _render(fresh, fresh.integrator())
+    assert not np.array_equal(got, first) and np.allclose(got, want, rtol=1e-6, atol=1e-7 * want.max())

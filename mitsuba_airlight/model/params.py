@@ -175,7 +175,9 @@ def state(plugins):
             if not dr.is_array_v(value):
                 key.append((name, value))
                 continue
-            comps = _components(value)
+            # (held as arrays of their own: the value read may be the plugin's member itself, which
+            # params.update() reassigns, and holding it would not keep these variables alive)
+            comps = [type(c)(c) for c in _components(value)]
             held += comps
             key.append((name,) + tuple((c.index, dr.grad_enabled(c)) for c in comps))
     return tuple(key), held

@@ -233,6 +233,25 @@ def test_unchanged_frame_reads_nothing_back(name, reverse, monkeypatch):
         dr.clear_grad(params[key])
 
 
+@pytest.mark.parametrize("name, key", [("spot_floor", "spot.intensity.value"), ("hg_0.7", "light.position")])
+def test_repeated_derivative_passes_of_the_same_parameters_agree(name, key):
+    """Two reverse passes of ``mi.render(scene, params)`` with the same differentiated parameters
+    give the same gradient: values the model keeps across renders (``params.kept_unchanged``) are
+    not kept where a parameter is differentiated (their AD graph, consumed by the first backward
+    pass, would give the second none)."""
+    scene = load(name, {"type": "airlight"})
+    params = mi.traverse(scene)
+    dr.enable_grad(params[key])
+    params.update()
+    grads = []
+    for _ in range(3):
+        img = mi.render(scene, params, spp=1, seed=0)
+        dr.backward(dr.mean(img))
+        grads.append(np.asarray(dr.grad(params[key])).ravel().copy())
+        dr.clear_grad(params[key])
+    assert np.any(grads[0] != 0) and all(np.allclose(g, grads[0], rtol=1e-5) for g in grads[1:]), grads
+
+
 def test_host_reads_follow_writes_in_place():
     """A value read back once per variable (``scene._values``) is not stale after the array is written
     in place: the read holds the variable, so Dr.Jit copies before the write."""

@@ -12,7 +12,7 @@ from mitsuba_airlight.model.scene import (SceneError, broadcast, light_spec, med
                                           spectrum_channels, spectrum_from_channels, stack_lights)
 from mitsuba_airlight.integrators.common import AnalyticBase
 from mitsuba_airlight.model.lanes import Packed, compacted as _compacted, loop_sum
-from mitsuba_airlight.model.params import Kept
+from mitsuba_airlight.model.params import slot
 
 
 def _stacked(pieces, n):
@@ -324,21 +324,17 @@ class AirlightIntegrator(AnalyticBase):
         return spectrum_from_channels(dual.radiance(med, spec.lit(o, d, intervals)))
 
 
-#: the occluders' setups per light stack, kept while the stack and the occluders are (a stack is
-#: kept while its lights keep their parameters: ``scene.stack_lights``)
-_SETUPS = Kept()
-
-
 def _occluder_setups(stack, convex):
     """The closed-form occluders' per-light setups (``ConvexShape.setup``) for a light stack, packed
-    and evaluated: one kernel, made again only where the stack or an occluder changed."""
+    and evaluated in one kernel; kept on the stack (itself kept while its lights keep their
+    parameters: ``scene.stack_lights``) while the occluders are the same."""
     def make():
         setups = Packed([c.setup(stack.p) for c in convex])
         dr.eval(setups.flat)
-        return convex, setups
+        return setups
     if dr.flag(dr.JitFlag.SymbolicScope) or dr.flag(dr.JitFlag.FreezingScope):
-        return make()[1]
-    return _SETUPS.get(stack, tuple(id(c) for c in convex), make)[1]
+        return make()
+    return slot(stack, "occluder_setups").get(tuple(id(c) for c in convex), make, list(convex))
 
 
 def _sum_pieces(pieces, reach, integrate):

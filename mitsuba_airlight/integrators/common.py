@@ -19,7 +19,7 @@ from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.lanes import loop_sum
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
                                           _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
-from mitsuba_airlight.model.params import Kept, kept_unchanged, one_render, traverse
+from mitsuba_airlight.model.params import Kept, kept_unchanged, one_render, slot, traverse
 
 #: a scene without shapes passes its segments' end t = inf as a literal (see ``sample``), so that the
 #: trace folds what only bounded segments need (``scripts/kernel_profile.py``, variant ``ends traced``)
@@ -95,10 +95,8 @@ class AnalyticBase(mi.SamplingIntegrator):
             occ = self._occluders
             plugins = list(dict.fromkeys([c.shape for c in occ.convex] + list(occ.rest or []))) + \
                 [lm.emitter for lm in self._model.lights]
-            # (kept on the integrator: a module-level store would hold every scene it rendered)
-            kept = self.__dict__.setdefault("_refreshed_kept", Kept(limit=1))
             self._occluders, self._light_occluders = kept_unchanged(
-                kept, self._model, plugins, lambda: self._occluders_now(occ))
+                slot(self._model, "occluders"), plugins, lambda: self._occluders_now(occ))
 
     def _occluders_now(self, occ):
         """(``occ`` refreshed, each light's share of it): :meth:`_refresh_occluders`' work."""

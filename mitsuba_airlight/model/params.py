@@ -183,15 +183,40 @@ def state(plugins):
     return tuple(key), held
 
 
-def kept_unchanged(kept: "Kept", owner, plugins, make, extra=()):
-    """``make()``, or the value ``kept`` holds for ``owner``, made when the parameters of ``plugins``
-    were the ones they are now (:func:`state`; ``extra``: more of the key). Not in a symbolic scope
-    (a variable made there may not be used outside it) nor in a ``dr.freeze`` recording (which may not
-    use arrays made before it), where it is ``make()``."""
+class Slot:
+    """One value kept on the object that owns the slot (so it lives and goes with it: a module-level
+    store would hold every scene rendered, and dropping it when full made a frame's kept values
+    depend on the renders before it), with the key it was made for and what it holds alive."""
+
+    def __init__(self):
+        self.key, self.value, self.held = None, None, ()
+
+    def get(self, key, make, held=()):
+        """``make()``, or the kept value if it was made for an equal ``key`` (whose ids, if any, name
+        objects in ``held``, kept alive with it)."""
+        if self.key is None or self.key != key:
+            self.value, self.key, self.held = make(), key, held
+        return self.value
+
+
+def slot(owner, name: str) -> Slot:
+    """The :class:`Slot` ``name`` of ``owner`` (made on first use)."""
+    return owner.__dict__.setdefault("_slot_" + name, Slot())
+
+
+def kept_unchanged(where: Slot, plugins, make, extra=()):
+    """``make()``, or the value kept in ``where``, made when the parameters of ``plugins`` were the
+    ones they are now (:func:`state`; ``extra``: more of the key). Not in a symbolic scope (a
+    variable made there may not be used outside it), in a ``dr.freeze`` recording (which may not
+    use arrays made before it), nor where a parameter is differentiated: there it is ``make()``."""
     if dr.flag(dr.JitFlag.SymbolicScope) or dr.flag(dr.JitFlag.FreezingScope):
         return make()
     now = state(plugins)
     if now is None:
         return make()
     key, held = now
-    return kept.get(owner, (key, tuple(extra)), lambda: (held, make()))[1]
+    if any(dr.grad_enabled(x) for x in held):
+        # (a value made with derivatives carries its AD graph, which a backward pass consumes: kept,
+        # a second derivative pass of the same parameters would get none)
+        return make()
+    return where.get((key, tuple(extra)), make, held)

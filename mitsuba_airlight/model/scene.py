@@ -24,7 +24,7 @@ import numpy as np
 
 from mitsuba_airlight.core import angular
 from mitsuba_airlight.model.lanes import Packed, stacked
-from mitsuba_airlight.model.params import Kept, host, host_matrix, kept_unchanged, one_render, per_render, traverse
+from mitsuba_airlight.model.params import host, host_matrix, kept_unchanged, one_render, per_render, slot, traverse
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
 from mitsuba_airlight.core.geometry import Geometry
@@ -259,7 +259,7 @@ class LightModel:
         surface light loops both stack every light: 16 emitter queries each on the street)."""
         if dr.size_v(wavelengths) == 0:        # (rgb and mono: no per-lane wavelengths to tell apart)
             return per_render(self, ("light_params", width), lambda: kept_unchanged(
-                _LIGHT_PARAMS, self, [self.emitter], lambda: self._light_params(wavelengths, width), (width,)))
+                slot(self, f"light_params_{width}"), [self.emitter], lambda: self._light_params(wavelengths, width)))
         return self._light_params(wavelengths, width)
 
     def _light_params(self, wavelengths, width: int):
@@ -433,24 +433,19 @@ def spot_cones(axis, cos_cutoff, cos_beam, beam_edge: bool):
     return Cone(axis, cos_cutoff), (Cone(axis, cos_beam) if beam_edge else None)
 
 
-#: each light's :meth:`LightModel.light_params` and each stack of them (:func:`stack_lights`), kept
-#: across renders while the lights' parameters are the same variables (``params.kept_unchanged``):
-#: the lighthouse's three lights were stacked three times a frame, 1.4 ms of its 21 ms of Python
-_LIGHT_PARAMS = Kept()
-_STACKS = {False: Kept(), True: Kept()}     # (per as_spots: a light is in one stack of each kind)
-
-
 def stack_lights(lights, wavelengths, as_spots: bool = False) -> LightParams:
     """The :class:`LightParams` of several lights of one kind stacked (one entry per light, evaluated
     in one kernel; read back per ray with :meth:`LightParams.gather`). ``as_spots``: point lights
     enter as spots whose cone and beam are the whole sphere (falloff 1): a stack of any lights. Kept
-    while the lights keep their parameters (:data:`_STACKS`)."""
+    across renders (on the first light) while the lights keep their parameters, whose
+    :meth:`LightModel.light_params` are then kept too (the lighthouse's three lights were stacked
+    three times a frame: 1.4 ms of its 21 ms of Python)."""
     prms = [lm.light_params(wavelengths) for lm in lights]
     if dr.size_v(wavelengths) != 0 or dr.flag(dr.JitFlag.SymbolicScope) or dr.flag(dr.JitFlag.FreezingScope):
         return _stacked_params(prms, as_spots)
-    # (the key names the light parameters it was stacked from, and the kept value holds them)
-    return _STACKS[as_spots].get(lights[0], tuple(id(q) for q in prms),
-                                 lambda: (prms, _stacked_params(prms, as_spots)))[1]
+    # (the key names the light parameters it was stacked from, held with it)
+    return slot(lights[0], f"stack_{as_spots}_{len(lights)}").get(
+        tuple(id(q) for q in prms), lambda: _stacked_params(prms, as_spots), prms)
 
 
 def _stacked_params(prms, as_spots: bool) -> LightParams:

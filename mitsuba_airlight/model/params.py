@@ -10,8 +10,11 @@ no parameter changes); outside it such a plugin is traversed again at every call
 
 Parameter values read back to the host (:func:`host`, :func:`host_matrix`) are read once per Dr.Jit
 variable: a frame whose parameters are the variables of the last frame reads nothing back. Across
-renders, what the model derives on the host from a plugin's geometry (a mesh's convex pieces, a
-shape's covering balls) is kept while the values it was derived from are unchanged (:class:`Kept`).
+renders, what the model derives from a plugin is kept while the plugin's parameters are the same
+Dr.Jit variables (:func:`state`, :func:`kept_unchanged`, in a :class:`Slot` of the object that uses
+it: a light's parameters and stacks, the occluders' refresh), or, for what it derives on the host from
+a plugin's geometry (a mesh's convex pieces, a shape's covering balls), while the host values are
+equal (:class:`Kept`).
 
 Imports Mitsuba only (the model's modules build on it).
 """

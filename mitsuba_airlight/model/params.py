@@ -207,9 +207,10 @@ def slot(owner, name: str) -> Slot:
     return owner.__dict__.setdefault("_slot_" + name, Slot())
 
 
-def kept_unchanged(where: Slot, plugins, make):
+def kept_unchanged(where: Slot, plugins, make, settle=None):
     """``make()``, or the value kept in ``where``, made when the parameters of ``plugins`` were the
-    ones they are now (:func:`state`). Not in a symbolic scope (a
+    ones they are now (:func:`state`); ``settle(value)``: applied to a value before it is kept (e.g.
+    evaluating its arrays). Not in a symbolic scope (a
     variable made there may not be used outside it), in a ``dr.freeze`` recording (which may not
     use arrays made before it), nor where a parameter is differentiated: there it is ``make()``."""
     if dr.flag(dr.JitFlag.SymbolicScope) or dr.flag(dr.JitFlag.FreezingScope):
@@ -222,4 +223,4 @@ def kept_unchanged(where: Slot, plugins, make):
         # (a value made with derivatives carries its AD graph, which a backward pass consumes: kept,
         # a second derivative pass of the same parameters would get none)
         return make()
-    return where.get(key, make, held)
+    return where.get(key, make if settle is None else (lambda: settle(make())), held)

@@ -259,7 +259,8 @@ class LightModel:
         surface light loops both stack every light: 16 emitter queries each on the street)."""
         if dr.size_v(wavelengths) == 0:        # (rgb and mono: no per-lane wavelengths to tell apart)
             return per_render(self, ("light_params", width), lambda: kept_unchanged(
-                slot(self, f"light_params_{width}"), [self.emitter], lambda: self._light_params(wavelengths, width)))
+                slot(self, f"light_params_{width}"), [self.emitter], lambda: self._light_params(wavelengths, width),
+                settle=_evaluated))
         return self._light_params(wavelengths, width)
 
     def _light_params(self, wavelengths, width: int):
@@ -425,6 +426,15 @@ class LightParams:
         if not self.is_spot:
             return None, None
         return spot_cones(self.axis, *self.cosines(), beam_edge)
+
+
+def _evaluated(prm: LightParams) -> LightParams:
+    """``prm`` with its arrays evaluated (one kernel), as a light's parameters are kept across renders
+    (:meth:`LightModel.light_params`): kept lazy, a frame that made some lights' parameters anew and
+    kept others traced other kernels than the frames around it (the lighthouse animation compiled a
+    kernel again at its second frame: ``tests/test_long_runs.py``)."""
+    dr.eval(prm.fields())
+    return prm
 
 
 def spot_cones(axis, cos_cutoff, cos_beam, beam_edge: bool):

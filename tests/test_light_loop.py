@@ -219,3 +219,19 @@ def test_light_stacks_and_occluders_kept_while_nothing_changes(monkeypatch):
     change(fresh)
     want = _render(fresh, fresh.integrator())
     assert not np.array_equal(got, first) and np.allclose(got, want, rtol=1e-6, atol=1e-7 * want.max())
+
+
+@pytest.mark.parametrize("name", ["lighthouse", "street"])
+def test_unchanged_frame_launches_what_the_floor_launches(name):
+    """An unchanged frame (the second render) of the shipped multi-light scenes with occluders
+    launches as many kernels as the floor integrator's frame: the light stacks and the occluders'
+    setups, a kernel each when made, are kept across renders (``params.kept_unchanged``; the
+    lighthouse launched 13 a frame, the street 9)."""
+    scene = mi.load_file(str(SCENES / f"{name}.xml"), res_x=16, res_y=16)
+    integ = scene.integrator()
+    floor = mi.load_dict({"type": "floor"})
+    mi.render(scene, spp=1)
+    mi.render(scene, integrator=floor, spp=1)
+    n = kernel_launches(lambda: mi.render(scene, integrator=integ, spp=1))
+    n_floor = kernel_launches(lambda: mi.render(scene, integrator=floor, spp=1))
+    assert n == n_floor, (n, n_floor)

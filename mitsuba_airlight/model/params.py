@@ -129,14 +129,16 @@ def _components(x) -> list:
 
 
 def _read(x) -> np.ndarray:
-    if dr.width(x) > _READ_WIDTH:
+    def values_of(x):
         return np.atleast_1d(np.asarray(x.numpy())).ravel()
+    if dr.width(x) > _READ_WIDTH:
+        return values_of(x)
     hit = _READ.get(x.index)
     if hit is None:
         if len(_READ) >= _READ_LIMIT:
             _READ.clear()
         held = type(x)(x)           # (reading a literal evaluates the array read into a new variable)
-        values = np.atleast_1d(np.asarray(x.numpy())).ravel()
+        values = values_of(x)
         values.setflags(write=False)
         hit = _READ[held.index] = (held, values)
     return hit[1]
@@ -166,24 +168,40 @@ def state(plugins):
     array's variables (their indices, and whether each is differentiated here: ``dr.grad_enabled``
     sees ``dr.suspend_grad``) and any other value as it is. Equal keys, equal parameters (the arrays
     are held with the key: their indices are not reused, and a held variable is not written in place:
-    :data:`_READ`). None where a plugin's traversal holds a parameter by value (a Python plugin's)."""
+    :data:`_READ`). None where a plugin's traversal holds a parameter by value (a Python plugin's).
+    Each plugin's part once per render (:func:`per_render`: a light's is asked for by its parameters
+    and by the occluders' refresh)."""
+    parts = [per_render(plugin, ("state",), lambda plugin=plugin: _state_of(plugin)) for plugin in plugins]
+    if any(part is None for part in parts):
+        return None
+    return tuple(key for key, _ in parts), [x for _, held in parts for x in held]
+
+
+def _state_of(plugin):
+    """:func:`state` of one plugin."""
+    params = traverse(plugin)
+    if not _reads_live(params):
+        return None
     key, held = [], []
-    for plugin in plugins:
-        params = traverse(plugin)
-        if not _reads_live(params):
-            return None
-        for name, (handle, kind, node, _) in params.properties.items():
-            value = params.get_property(handle, kind, node)
-            value = getattr(value, "matrix", value)         # (a transform: its matrix)
-            if not dr.is_array_v(value):
-                key.append((name, value))
-                continue
-            # (held as arrays of their own: the value read may be the plugin's member itself, which
-            # params.update() reassigns, and holding it would not keep these variables alive)
-            comps = [type(c)(c) for c in _components(value)]
-            held += comps
-            key.append((name,) + tuple((c.index, dr.grad_enabled(c)) for c in comps))
+    for name, (handle, kind, node, _) in params.properties.items():
+        value = params.get_property(handle, kind, node)
+        value = getattr(value, "matrix", value)         # (a transform: its matrix)
+        if not dr.is_array_v(value):
+            key.append((name, value))
+            continue
+        # (held as arrays of their own: the value read may be the plugin's member itself, which
+        # params.update() reassigns, and holding it would not keep these variables alive)
+        comps = [type(c)(c) for c in _components(value)]
+        held += comps
+        key.append((name,) + tuple((c.index, dr.grad_enabled(c)) for c in comps))
     return tuple(key), held
+
+
+def keeps_across_renders() -> bool:
+    """Whether a value made now may be kept for later renders: not in a symbolic scope (a variable
+    made there may not be used outside it) nor in a ``dr.freeze`` recording (which may not use arrays
+    made before it)."""
+    return not (dr.flag(dr.JitFlag.SymbolicScope) or dr.flag(dr.JitFlag.FreezingScope))
 
 
 class Slot:
@@ -210,10 +228,9 @@ def slot(owner, name: str) -> Slot:
 def kept_unchanged(where: Slot, plugins, make, settle=None):
     """``make()``, or the value kept in ``where``, made when the parameters of ``plugins`` were the
     ones they are now (:func:`state`); ``settle(value)``: applied to a value before it is kept (e.g.
-    evaluating its arrays). Not in a symbolic scope (a
-    variable made there may not be used outside it), in a ``dr.freeze`` recording (which may not
-    use arrays made before it), nor where a parameter is differentiated: there it is ``make()``."""
-    if dr.flag(dr.JitFlag.SymbolicScope) or dr.flag(dr.JitFlag.FreezingScope):
+    evaluating its arrays). ``make()`` where nothing may be kept (:func:`keeps_across_renders`) or a
+    parameter is differentiated."""
+    if not keeps_across_renders():
         return make()
     now = state(plugins)
     if now is None:

@@ -266,6 +266,19 @@ def test_host_reads_follow_writes_in_place():
     assert _values(lit)[0] == 0.25 and _values(mi.Float(0.5))[0] == 0.5
 
 
+@pytest.mark.parametrize("integrator, words", [
+    ({"type": "airlight", "degree": 4}, ("AirlightIntegrator[", "degree = 4", "reduced = True", "unsupported = 'error'")),
+    ({"type": "raymarch", "steps": 7}, ("RaymarchIntegrator[", "steps = 7", "rule = 'midpoint'")),
+    ({"type": "equiangular", "samples": 3}, ("EquiangularIntegrator[", "samples = 3", "shadows = True")),
+    ({"type": "floor", "miss": 0.25}, ("FloorIntegrator[", "miss = 0.25"))])
+def test_scene_prints_with_each_integrator(integrator, words):
+    """``str(scene)`` (Mitsuba asks every plugin for ``to_string()``) names the integrator and its
+    parameters."""
+    text = str(load("hg_0.7", integrator))
+    for w in words:
+        assert w in text, (w, text)
+
+
 @pytest.mark.parametrize("g", [0.0, -0.0])
 def test_hg_with_g_zero_takes_the_exact_isotropic_path(g):
     """HG at g = 0 is the isotropic phase: same image as the isotropic plugin, bit for bit (the exact

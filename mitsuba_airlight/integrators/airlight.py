@@ -145,6 +145,8 @@ class AirlightIntegrator(AnalyticBase):
             img = mi.render(mi.load_file('scenes/point_fog.xml'))
     """
 
+    described = AnalyticBase.described + ("degree", "reduced", "light_cutoff")
+
     def __init__(self, props):
         super().__init__(props)
         self.degree = int(props.get("degree", dual.DEFAULT_DEGREE))

@@ -26,7 +26,20 @@ from mitsuba_airlight.model.params import Kept, kept_unchanged, one_render, slot
 FOLD_UNBOUNDED = True
 
 
+def describe(plugin) -> str:
+    """``to_string()`` of a Python integrator (Mitsuba asks every plugin for it: ``print(scene)``, a
+    scene's ``repr``; a Python plugin without one made those raise): its class and the parameters
+    named by its class attribute ``described``. (A method assigned in each class: a nanobind class
+    takes one base, no mixin.)"""
+    fields = ", ".join(f"{k} = {getattr(plugin, k)!r}" for k in plugin.described)
+    return f"{type(plugin).__name__}[{fields}]"
+
+
 class AnalyticBase(mi.SamplingIntegrator):
+    described = ("hide_emitters", "max_crossings", "unsupported", "shadows", "shadow_samples",
+                 "shadow_refine", "shadow_exact")
+    to_string = describe
+
     def __init__(self, props):
         super().__init__(props)
         self.hide_emitters = bool(props.get("hide_emitters", False))

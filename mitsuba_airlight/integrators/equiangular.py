@@ -179,6 +179,8 @@ class EquiangularIntegrator(AnalyticBase):
             img = mi.render(scene, integrator=mi.load_dict({'type': 'equiangular'}), spp=256)
     """
 
+    described = AnalyticBase.described + ("samples",)
+
     def __init__(self, props):
         super().__init__(props)
         self.samples = int(props.get("samples", 1))

@@ -4,6 +4,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from mitsuba_airlight.integrators.common import describe
 from mitsuba_airlight.model.scene import SceneError
 
 
@@ -45,6 +46,9 @@ class FloorIntegrator(mi.SamplingIntegrator):
             scene = mi.load_file('scenes/point_fog.xml')
             img = mi.render(scene, integrator=mi.load_dict({'type': 'floor'}), spp=1)
     """
+
+    described = ("hit", "miss")
+    to_string = describe
 
     def __init__(self, props):
         super().__init__(props)

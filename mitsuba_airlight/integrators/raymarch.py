@@ -126,6 +126,8 @@ class RaymarchIntegrator(AnalyticBase):
             img = mi.render(scene, integrator=mi.load_dict({'type': 'raymarch', 'rule': 'gauss'}), spp=1)
     """
 
+    described = AnalyticBase.described + ("steps", "rule", "max_distance")
+
     def __init__(self, props):
         super().__init__(props)
         self.steps = int(props.get("steps", 64))

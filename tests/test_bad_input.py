@@ -58,6 +58,15 @@ def render_error(scene) -> SceneError:
     return ei.value
 
 
+def assert_same_image(a, b):
+    """``a`` and ``b`` equal bit for bit (saying where they are not: how many pixels, by how much)."""
+    if not np.array_equal(a, b):
+        diff = np.abs(a.astype(np.float64) - b)
+        raise AssertionError(f"images differ in {int(np.sum(a != b))} of {a.size} values (NaN: "
+                             f"{int(np.isnan(a).sum())}, {int(np.isnan(b).sum())}); largest difference "
+                             f"{np.nanmax(diff):.3g}, relative {np.nanmax(diff / np.maximum(np.abs(b), 1e-30)):.3g}")
+
+
 def assert_names(err, *words):
     msg = str(err)
     assert "\n" not in msg.strip(), f"not one line: {msg!r}"
@@ -320,18 +329,20 @@ def test_volpath_depth_parameters(kind):
     """A volpath scene's max_depth / rr_depth (Mitsuba's own scenes pass them to $integrator):
     max_depth 2 and rr_depth are accepted and change nothing; a deeper path names max_depth and the
     way out, and renders single scattering with unsupported="ignore"; 0 and 1 are refused."""
-    base = np.asarray(mi.render(mi.load_dict(scene_dict(integrator={"type": kind})), spp=1))
-    same = np.asarray(mi.render(mi.load_dict(scene_dict(integrator={"type": kind, "max_depth": 2,
-                                                                    "rr_depth": 3})), spp=1))
-    assert np.array_equal(base, same)
+    # (one scene, each integrator passed to mi.render: the claim is about the integrator's
+    # parameters, not about loading the scene again)
+    scene = mi.load_dict(scene_dict(integrator={"type": kind}))
+    base = np.asarray(mi.render(scene, spp=1))
+    same = mi.load_dict({"type": kind, "max_depth": 2, "rr_depth": 3})
+    assert_same_image(np.asarray(mi.render(scene, integrator=same, spp=1)), base)
     for depth, words in ((-1, ("max_depth", "-1", "multiple scattering", "unsupported")),
                          (8, ("max_depth", "8", "max_depth=2")), (1, ("max_depth", "= 1", "volpath"))):
         with pytest.raises(Exception) as ei:
             mi.load_dict(scene_dict(integrator={"type": kind, "max_depth": depth}))
         for w in words:
             assert w in str(ei.value), (depth, str(ei.value))
-    ignored = mi.load_dict(scene_dict(integrator={"type": kind, "max_depth": -1, "unsupported": "ignore"}))
-    assert np.array_equal(np.asarray(mi.render(ignored, spp=1)), base)
+    ignored = mi.load_dict({"type": kind, "max_depth": -1, "unsupported": "ignore"})
+    assert_same_image(np.asarray(mi.render(scene, integrator=ignored, spp=1)), base)
     with pytest.raises(Exception):
         mi.load_dict(scene_dict(integrator={"type": kind, "max_depth": 1, "unsupported": "ignore"}))
 

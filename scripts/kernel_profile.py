@@ -118,7 +118,7 @@ def main(argv=None) -> int:
         ("degree 0", {"type": "airlight", "degree": 0}, None),
         ("no fallback", {"type": "airlight"}, [(dual, "_fallback", lambda closed, *r, **k: tuple(closed))]),
         ("no residuals", {"type": "airlight"},
-         [(dual, "_residual_v", lambda geo, st, H, f, K, lo, hi, bps, line, nc, *rest: zeros(geo, nc)),
+         [(dual, "_residual_v", lambda geo, st, H, f, K, lo, hi, bps, line, nc, *rest, **kw: zeros(geo, nc)),
           (dual, "_residual_w", lambda geo, st, H, f, K, lo, hi, bps, line, R_b, T_b, s_b, nc, *rest:
            zeros(geo, nc))]),
         ("no Bessel weights", {"type": "airlight"},
@@ -178,7 +178,9 @@ def main(argv=None) -> int:
     integs = {name: mi.load_dict(props) for name, props, _ in variants}
 
     def timed(name, patches):
-        """(wall, kernel execution) seconds of one frame of variant ``name``, its patches applied."""
+        """(wall, kernel execution) seconds of one frame of variant ``name``, its patches applied, and
+        the operation count of its largest kernel (what the trace built: tracing costs ~1 us an
+        operation)."""
         saved = [(m, k, getattr(m, k)) for m, k, _ in patches or []]
         try:
             for m, k, f in patches or []:
@@ -188,7 +190,7 @@ def main(argv=None) -> int:
             frame(integs[name])
             wall = time.perf_counter() - t
             hist = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
-            return wall, sum(k["execution_time"] for k in hist) / 1e3
+            return wall, sum(k["execution_time"] for k in hist) / 1e3, max(k["operation_count"] for k in hist)
         finally:
             for m, k, f in saved:
                 setattr(m, k, f)
@@ -210,11 +212,11 @@ def main(argv=None) -> int:
     print(f"{Path(a.scene).stem} {a.res}x{a.res}, 1 spp, median of {a.rounds} interleaved rounds "
           f"(wall; kernel execution; the fastest round's kernel execution, which a shared machine's "
           f"load inflates least)")
-    for name, (t, k) in out.items():
+    for name, (t, k, ops) in out.items():
         extra = "" if name in ("floor", "full") else f"   stage cost {1e3 * (full - t):+.1f} ms"
         print(f"  {name:20s} {1e3 * t:8.1f} ms  {t / out['floor'][0]:5.2f}x floor  kernels {1e3 * k:6.1f} ms"
-              f" (fastest {1e3 * fastest[name]:6.1f} ms){extra}")
-    wall, exe = out["full"]
+              f" (fastest {1e3 * fastest[name]:6.1f} ms)  {int(ops):6d} ops{extra}")
+    wall, exe, _ = out["full"]
     print(f"  full frame: {1e3 * wall:.1f} ms wall, {1e3 * exe:.1f} ms in kernels, "
           f"{1e3 * (wall - exe):.1f} ms tracing and launching")
     return 0

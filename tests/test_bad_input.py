@@ -329,9 +329,14 @@ def test_volpath_depth_parameters(kind):
     """A volpath scene's max_depth / rr_depth (Mitsuba's own scenes pass them to $integrator):
     max_depth 2 and rr_depth are accepted and change nothing; a deeper path names max_depth and the
     way out, and renders single scattering with unsupported="ignore"; 0 and 1 are refused."""
-    # (one scene, each integrator passed to mi.render: the claim is about the integrator's
-    # parameters, not about loading the scene again)
-    scene = mi.load_dict(scene_dict(integrator={"type": kind}))
+    # One scene, each integrator passed to mi.render (the claim is about the integrator's
+    # parameters), and a box filter: a pixel then takes one sample at 1 spp. With the default
+    # Gaussian each pixel sums the samples of both of the film's 8-lane SIMD packets into per-thread
+    # copies (Dr.Jit's scatter-add on LLVM) added at the end, so its last bit depends on whether one
+    # thread or two ran the packets (CI at 11265d8 once found the two renders unequal).
+    d = scene_dict(integrator={"type": kind})
+    d["sensor"]["film"]["rfilter"] = {"type": "box"}
+    scene = mi.load_dict(d)
     base = np.asarray(mi.render(scene, spp=1))
     same = mi.load_dict({"type": kind, "max_depth": 2, "rr_depth": 3})
     assert_same_image(np.asarray(mi.render(scene, integrator=same, spp=1)), base)

@@ -10,8 +10,9 @@ that round's primal, so load from other jobs on the machine moves both sides of 
 * ``primal``: ``mi.render(scene)`` (no gradients);
 * ``reverse``: ``mi.render(scene, params)`` + ``dr.backward`` of an L2 loss against a target (the
   primal image scaled by 0.9) + evaluating the gradients of every differentiable medium and light
-  parameter (``--params``; default all that ``mi.traverse`` exposes: sigma_t, albedo, HG g, the
-  point light's intensity and position);
+  parameter (``--params``: short names, or any key of ``mi.traverse`` or its ending, e.g.
+  ``spot.to_world`` for a spot's pose; default all that it exposes of sigma_t, albedo, HG g, the
+  lights' intensity and position);
 * ``reverse[sigma_t]``: the same with only sigma_t differentiated;
 * ``forward``: ``dr.forward_to`` of the image for a tangent on sigma_t (all channels): the gradient
   image d image / d sigma_t;
@@ -186,7 +187,9 @@ def main(argv=None) -> int:
             for k in which:
                 dr.disable_grad(params[k])
             params.update()
-            run.grads = {k: np.asarray(g, dtype=float).ravel().tolist() for k, g in zip(which, grads)}
+            # (a transform's gradient is a transform: its matrix)
+            run.grads = {k: np.asarray(getattr(g, "matrix", g), dtype=float).ravel().tolist()
+                         for k, g in zip(which, grads)}
         run.backward_s = []
         return run
 

@@ -252,6 +252,39 @@ def test_repeated_derivative_passes_of_the_same_parameters_agree(name, key):
     assert np.any(grads[0] != 0) and all(np.allclose(g, grads[0], rtol=1e-5) for g in grads[1:]), grads
 
 
+def test_derivative_pass_after_a_change_of_parameters_traces_what_the_next_one_does():
+    """After the differentiated parameters change (a spot's pose, then σ_t alone), the first reverse
+    pass launches the kernels the passes after it launch (no kernel first met at the second pass: it
+    would be compiled there). The model keeps a light's parameters across renders only at width 1:
+    kept at a derivative pass's ray count, they were evaluated mid-trace, with what that trace had
+    scheduled, and the second pass traced another radiance kernel."""
+    scene = load("spot_floor", {"type": "airlight"})
+    params = mi.traverse(scene)
+    st = "fog.sigma_t.value.value"
+
+    def kernels(keys):
+        for k in keys:
+            dr.enable_grad(params[k])
+        params.update()
+        dr.kernel_history()
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        try:
+            img = mi.render(scene, params, spp=1, seed=0)
+            dr.backward(dr.mean(img))
+            dr.eval([dr.grad(params[k]) for k in keys])
+            dr.sync_thread()
+            return [k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+        finally:
+            dr.set_flag(dr.JitFlag.KernelHistory, False)
+            for k in keys:
+                dr.disable_grad(params[k])
+            params.update()
+
+    kernels([st, "spot.to_world"])
+    first, second, third = (kernels([st]) for _ in range(3))
+    assert set(second) <= set(first) and set(third) == set(second), (first, second)
+
+
 def test_host_reads_follow_writes_in_place():
     """A value read back once per variable (``scene._values``) is not stale after the array is written
     in place: the read holds the variable, so Dr.Jit copies before the write."""

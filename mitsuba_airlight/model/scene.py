@@ -258,11 +258,17 @@ class LightModel:
         intensity spectrum from Mitsuba's own ``sample_direction`` (on the axis), queried once (width
         1, unmasked) and widened once (:func:`broadcast`). Made once per render (the volume and the
         surface light loops both stack every light: 16 emitter queries each on the street)."""
-        if dr.size_v(wavelengths) == 0:        # (rgb and mono: no per-lane wavelengths to tell apart)
-            return per_render(self, ("light_params", width), lambda: kept_unchanged(
-                slot(self, f"light_params_{width}"), [self.emitter], lambda: self._light_params(wavelengths, width),
-                settle=_evaluated))
-        return self._light_params(wavelengths, width)
+        if dr.size_v(wavelengths) != 0:        # (spectral: per-lane wavelengths)
+            return self._light_params(wavelengths, width)
+        if width > 1:
+            # made in each render, not kept: widened in the kernel it costs nothing, and kept
+            # (evaluated when made, in the middle of a derivative pass's trace, with whatever that
+            # trace had scheduled) the first pass after a parameter change traced another kernel
+            # than the passes after it (spot_floor, reverse mode: a kernel compiled at the 2nd call)
+            return per_render(self, ("light_params", width), lambda: self._light_params(wavelengths, width))
+        return per_render(self, ("light_params", 1), lambda: kept_unchanged(
+            slot(self, "light_params"), [self.emitter], lambda: self._light_params(wavelengths, 1),
+            settle=_evaluated))
 
     def _light_params(self, wavelengths, width: int):
         p = self.position()

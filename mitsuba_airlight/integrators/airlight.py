@@ -12,7 +12,7 @@ from mitsuba_airlight.model.scene import (SceneError, broadcast, light_spec, med
                                           spectrum_channels, spectrum_from_channels, stack_lights)
 from mitsuba_airlight.integrators.common import AnalyticBase
 from mitsuba_airlight.model.lanes import Packed, compacted as _compacted, loop_sum
-from mitsuba_airlight.model.params import keeps_across_renders, slot
+from mitsuba_airlight.model.params import slot
 
 
 def _stacked(pieces, n):
@@ -334,8 +334,6 @@ def _occluder_setups(stack, convex):
         setups = Packed([c.setup(stack.p) for c in convex])
         dr.eval(setups.flat)
         return setups
-    if not keeps_across_renders():
-        return make()
     return slot(stack, "occluder_setups").get(tuple(id(c) for c in convex), make, list(convex))
 
 

@@ -214,7 +214,10 @@ class Slot:
 
     def get(self, key, make, held=()):
         """``make()``, or the kept value if it was made for an equal ``key`` (whose ids, if any, name
-        objects in ``held``, kept alive with it)."""
+        objects in ``held``, kept alive with it). Only ``make()`` where nothing may be kept
+        (:func:`keeps_across_renders`)."""
+        if not keeps_across_renders():
+            return make()
         if self.key is None or self.key != key:
             self.value, self.key, self.held = make(), key, held
         return self.value
@@ -230,7 +233,7 @@ def kept_unchanged(where: Slot, plugins, make, settle=None):
     ones they are now (:func:`state`); ``settle(value)``: applied to a value before it is kept (e.g.
     evaluating its arrays). ``make()`` where nothing may be kept (:func:`keeps_across_renders`) or a
     parameter is differentiated."""
-    if not keeps_across_renders():
+    if not keeps_across_renders():      # (before forming the state: Slot.get would make() anyway)
         return make()
     now = state(plugins)
     if now is None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from mitsuba_airlight.core import angular
 from mitsuba_airlight.model.lanes import Packed, stacked
-from mitsuba_airlight.model.params import (host, host_matrix, kept_unchanged, keeps_across_renders, one_render,
+from mitsuba_airlight.model.params import (host, host_matrix, kept_unchanged, one_render,
                                            per_render, slot, traverse)
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
@@ -458,8 +458,6 @@ def stack_lights(lights, wavelengths, as_spots: bool = False) -> LightParams:
     :meth:`LightModel.light_params` are then kept too (the lighthouse's three lights were stacked
     three times a frame: 1.4 ms of its 21 ms of Python)."""
     prms = [lm.light_params(wavelengths) for lm in lights]
-    if not keeps_across_renders():
-        return _stacked_params(prms, as_spots)
     # (the key names the light parameters it was stacked from, held with it)
     return slot(lights[0], f"stack_{as_spots}_{len(lights)}").get(
         tuple(id(q) for q in prms), lambda: _stacked_params(prms, as_spots), prms)

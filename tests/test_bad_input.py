@@ -58,6 +58,13 @@ def render_error(scene) -> SceneError:
     return ei.value
 
 
+def refused(d):
+    """``mi.load_dict(d)``, expected to raise, without parallel loading: Mitsuba's parallel loader
+    can report a dependent object's "Child object at index 1 has not been instantiated yet" instead
+    of the error that failed the child (once in CI, for the airlight integrator's 'degree')."""
+    return mi.load_dict(d, parallel=False)
+
+
 def assert_same_image(a, b):
     """``a`` and ``b`` equal bit for bit (saying where they are not: how many pixels, by how much)."""
     if not np.array_equal(a, b):
@@ -213,8 +220,8 @@ BALL_IN_FOG = {"ball": {"type": "sphere", "radius": 0.3, "center": [0, 0, 2], "b
 
 def test_rgb_albedo_above_one_rejected_by_mitsuba():
     with pytest.raises(RuntimeError) as ei:
-        mi.load_dict(scene_dict({"type": "homogeneous", "sigma_t": 0.5,
-                                 "albedo": {"type": "rgb", "value": [0.5, 1.2, 0.3]}}))
+        refused(scene_dict({"type": "homogeneous", "sigma_t": 0.5,
+                            "albedo": {"type": "rgb", "value": [0.5, 1.2, 0.3]}}))
     msg = str(ei.value)
     assert "homogeneous" in msg and "1.2" in msg and "[0, 1]" in msg, msg
 
@@ -231,7 +238,7 @@ def test_albedo_updated_out_of_range_is_caught():
 @pytest.mark.parametrize("g", [1.0, -1.0, 1.2])
 def test_hg_g_out_of_range_rejected_by_mitsuba(g):
     with pytest.raises(RuntimeError) as ei:
-        mi.load_dict(scene_dict(phase={"type": "hg", "g": g}))
+        refused(scene_dict(phase={"type": "hg", "g": g}))
     msg = str(ei.value)
     assert "HGPhaseFunction" in msg and "asymmetry parameter" in msg and "(-1, 1)" in msg, msg
 
@@ -319,7 +326,7 @@ def test_unsupported_emitter_ignored_on_request(kind):
 ])
 def test_bad_integrator_parameter(spec, words):
     with pytest.raises(Exception) as ei:
-        mi.load_dict(scene_dict(integrator=spec))
+        refused(scene_dict(integrator=spec))
     for w in words:
         assert w in str(ei.value), str(ei.value)
 
@@ -343,13 +350,13 @@ def test_volpath_depth_parameters(kind):
     for depth, words in ((-1, ("max_depth", "-1", "multiple scattering", "unsupported")),
                          (8, ("max_depth", "8", "max_depth=2")), (1, ("max_depth", "= 1", "volpath"))):
         with pytest.raises(Exception) as ei:
-            mi.load_dict(scene_dict(integrator={"type": kind, "max_depth": depth}))
+            refused(scene_dict(integrator={"type": kind, "max_depth": depth}))
         for w in words:
             assert w in str(ei.value), (depth, str(ei.value))
     ignored = mi.load_dict({"type": kind, "max_depth": -1, "unsupported": "ignore"})
     assert_same_image(np.asarray(mi.render(scene, integrator=ignored, spp=1)), base)
     with pytest.raises(Exception):
-        mi.load_dict(scene_dict(integrator={"type": kind, "max_depth": 1, "unsupported": "ignore"}))
+        refused(scene_dict(integrator={"type": kind, "max_depth": 1, "unsupported": "ignore"}))
 
 
 def test_variant_without_llvm_rejected():

@@ -405,7 +405,13 @@ def load_prepared(info):
     saved = [fr[i] for i in range(len(fr))]
     fr.prepend(str(info.path.resolve().parent))
     try:
-        scene = mi.load_string(info.xml)  # the parameters are in the XML (see _apply_params)
+        try:
+            scene = mi.load_string(info.xml)  # the parameters are in the XML (see _apply_params)
+        except Exception:
+            # again without parallel loading, which can report a dependent object's "Child object
+            # ... has not been instantiated yet" instead of the error that failed the child (seen
+            # once in CI): the serial load raises that error
+            scene = mi.load_string(info.xml, parallel=False)
     except Exception as e:  # Mitsuba raises RuntimeError for everything
         raise SceneError(_short_mitsuba_error(e, info)) from None
     finally:

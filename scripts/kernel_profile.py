@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Where an ``airlight`` frame's time goes, by disabling stages of the kernel one at a time.
 
-    python scripts/kernel_profile.py [SCENE] [--res 512] [--rounds 5] [--only VARIANT,...]
+    python scripts/kernel_profile.py [SCENE] [--res 512] [--rounds 5] [--only VARIANT,...] [--traced]
 
 Renders SCENE (default scenes/hg_halo.xml) at 1 spp with ``mi.render``, evaluated and synchronized
 (Dr.Jit launches LLVM kernels asynchronously), every variant once per round, ``--rounds`` interleaved
@@ -54,11 +54,15 @@ the difference to the full kernel:
 * ``ends traced``: the same image, a scene without shapes tracing its segments' end t as a value
   (``common.FOLD_UNBOUNDED`` false) instead of the literal inf the trace folds;
 * ``no cone pre-test``: the same image, the light loop evaluating every spot's double-precision cone
-  interval for every ray (``LightParams.may_reach`` always true).
+  interval for every ray (``LightParams.may_reach`` always true);
+* ``segments traced``: the same image to float32 rounding, the medium segments traced at every frame
+  (``common.FREEZE_SEGMENTS`` off) instead of replayed from their ``dr.freeze`` recording.
 
 The "no ..." variants compute wrong images: they only measure what each stage costs. Also prints, for
-the full kernel, the share of the frame that is kernel execution against the Python tracing of the
-frame, which Dr.Jit repeats at every ``mi.render`` even when the kernel is cached.
+the full kernel, the share of the frame that is kernel execution against the host's (the Python
+tracing and the launches). The medium segments are replayed from a recording (``common.FREEZE_SEGMENTS``,
+each variant's own, made with its patches) as ``mi.render`` does; ``--traced`` traces them at every
+frame, so that the tracing shows.
 """
 from __future__ import annotations
 
@@ -94,6 +98,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--only", default="",
                     help="comma-separated variants to run (besides floor and full; default: all)")
+    ap.add_argument("--traced", action="store_true",
+                    help="trace every frame's medium segments (common.FREEZE_SEGMENTS off): the Python "
+                         "tracing shows in the frame time, as before the segments were replayed")
     a = ap.parse_args(argv)
 
     import drjit as dr
@@ -105,6 +112,8 @@ def main(argv=None) -> int:
     from mitsuba_airlight.model import lanes, scene as scene_model
 
     scene = mi.load_file(a.scene, res_x=a.res, res_y=a.res, spp=1)
+    # (each variant has an integrator of its own, so its recording is made with its patches applied)
+    common.FREEZE_SEGMENTS = not a.traced
 
     def frame(integ):
         img = mi.render(scene, integrator=integ, spp=1)
@@ -168,6 +177,8 @@ def main(argv=None) -> int:
         # ... and the light loop runs every spot's double-precision geometry for every ray
         ("no cone pre-test", {"type": "airlight"},
          [(scene_model.LightParams, "may_reach", lambda self, o, d, t_a, t_b: dr.full(mi.Bool, True, dr.width(o)))]),
+        # ... and the medium segments traced at every frame, not replayed from their recording
+        ("segments traced", {"type": "airlight"}, [(common, "FREEZE_SEGMENTS", False)]),
     ]
     if a.only:
         keep = {"floor", "full"} | {v.strip() for v in a.only.split(",")}
@@ -218,7 +229,8 @@ def main(argv=None) -> int:
               f" (fastest {1e3 * fastest[name]:6.1f} ms)  {int(ops):6d} ops{extra}")
     wall, exe, _ = out["full"]
     print(f"  full frame: {1e3 * wall:.1f} ms wall, {1e3 * exe:.1f} ms in kernels, "
-          f"{1e3 * (wall - exe):.1f} ms tracing and launching")
+          f"{1e3 * (wall - exe):.1f} ms on the host (tracing and launching; the medium segments "
+          f"{'traced' if a.traced else 'replayed'})")
     return 0
 
 

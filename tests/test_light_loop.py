@@ -25,6 +25,8 @@ from mitsuba_airlight.tools.bench import fog_lights_scene, kernel_launches
 
 mitsuba_airlight.register("llvm_ad_rgb")
 
+from mitsuba_airlight.integrators import common  # noqa: E402
+
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 
@@ -173,7 +175,7 @@ def test_packed_stacks_read_back_what_plain_gathers_read():
     tree = [stacked([e[k] for e in entries]) if k < 5 else None for k in range(6)]
     idx = mi.UInt32([4, 0, 3, 3, 1, 2, 0])
     want = gathered(tree, idx)
-    for packed in (Packed(tree), Packed.of_entries(entries, tree)):
+    for packed in (Packed.of(tree), Packed.of_entries(entries, tree)):
         assert packed.flat is not None and packed.per == 2
         got = packed.gather(idx)
         assert got[5] is None and type(got[0]) is mi.Point3f and type(got[1]) is mi.Color3f
@@ -181,7 +183,7 @@ def test_packed_stacks_read_back_what_plain_gathers_read():
             assert np.array_equal(np.array(a), np.array(b)), (a, b)
     g = mi.Float(tree[2])
     dr.enable_grad(g)
-    assert Packed([g]).flat is None
+    assert Packed.of([g]).flat is None
 
 
 def test_light_stacks_and_occluders_kept_while_nothing_changes(monkeypatch):
@@ -221,17 +223,23 @@ def test_light_stacks_and_occluders_kept_while_nothing_changes(monkeypatch):
     assert not np.array_equal(got, first) and np.allclose(got, want, rtol=1e-6, atol=1e-7 * want.max())
 
 
+@pytest.mark.parametrize("frozen", [True, False], ids=["replayed", "traced"])
 @pytest.mark.parametrize("name", ["lighthouse", "street"])
-def test_unchanged_frame_launches_what_the_floor_launches(name):
+def test_unchanged_frame_launches_what_the_floor_launches(name, frozen, monkeypatch):
     """An unchanged frame (the second render) of the shipped multi-light scenes with occluders
-    launches as many kernels as the floor integrator's frame: the light stacks and the occluders'
-    setups, a kernel each when made, are kept across renders (``params.kept_unchanged``; the
-    lighthouse launched 13 a frame, the street 9)."""
+    launches as many kernels as the floor integrator's frame (the light stacks and the occluders'
+    setups, a kernel each when made, are kept across renders: ``params.kept_unchanged``; the
+    lighthouse launched 13 a frame, the street 9), and 2 more where its medium segment is replayed
+    from a recording (``common.FREEZE_SEGMENTS``): the segment's inputs and its radiance, the kept
+    stacks handed to the recording as inputs, not made again in it (6 more kernels on the lighthouse)."""
+    monkeypatch.setattr(common, "FREEZE_SEGMENTS", frozen)
     scene = mi.load_file(str(SCENES / f"{name}.xml"), res_x=16, res_y=16)
     integ = scene.integrator()
     floor = mi.load_dict({"type": "floor"})
-    mi.render(scene, spp=1)
-    mi.render(scene, integrator=floor, spp=1)
+    # (first frames under the kernel history too: Dr.Jit's flags are part of a recording's key)
+    kernel_launches(lambda: mi.render(scene, spp=1))
+    kernel_launches(lambda: mi.render(scene, integrator=floor, spp=1))
     n = kernel_launches(lambda: mi.render(scene, integrator=integ, spp=1))
     n_floor = kernel_launches(lambda: mi.render(scene, integrator=floor, spp=1))
-    assert n == n_floor, (n, n_floor)
+    assert n == n_floor + (2 if frozen else 0), (n, n_floor)
+    assert not frozen or integ._frozen_segments.n_recordings == 1

@@ -197,6 +197,13 @@ class AirlightIntegrator(AnalyticBase):
             self._add_light(total, mm, lm, *_stacked(pieces, n), o, d, wavelengths, med)
         return dr.select(active, total, 0.0)
 
+    def segment_inputs(self, mm, wavelengths):
+        """The kept values :meth:`segment_radiance` reads: each light loop's stack and occluder
+        setups (a single point light's parameters are made at the rays' width, in the kernel)."""
+        if not self._single_point(mm):
+            for group in self._light_loops(mm, wavelengths)[0]:
+                _group_stack(group, wavelengths)
+
     def traces_without_host_reads(self, model) -> bool:
         """Every light of every medium goes through a light loop or the single point light's direct
         kernel: the per-light kernels compact their rays (the count is read back)."""
@@ -241,9 +248,7 @@ class AirlightIntegrator(AnalyticBase):
         the kernel, where the work is skipped for SIMD packets that the light does not reach."""
         occ, lights = group
         beam_edge = lights[0].has_beam_edge
-        stack = stack_lights(lights, wavelengths)
-        convex = occ.convex if occ is not None else []
-        setups = _occluder_setups(stack, convex)
+        stack, convex, setups = _group_stack(group, wavelengths)
 
         def light(i):
             prm = stack.gather(i)
@@ -326,15 +331,25 @@ class AirlightIntegrator(AnalyticBase):
         return spectrum_from_channels(dual.radiance(med, spec.lit(o, d, intervals)))
 
 
-def _occluder_setups(stack, convex):
-    """The closed-form occluders' per-light setups (``ConvexShape.setup``) for a light stack, packed
-    and evaluated in one kernel; kept on the stack (itself kept while its lights keep their
-    parameters: ``scene.stack_lights``) while the occluders are the same."""
+def _group_stack(group, wavelengths):
+    """(stack, convex occluders, their setups) of a light loop's ``group`` (:meth:`_light_loops`)."""
+    occ, lights = group
+    stack = stack_lights(lights, wavelengths)
+    convex = occ.convex if occ is not None else []
+    return stack, convex, _occluder_setups(lights, stack, convex)
+
+
+def _occluder_setups(lights, stack, convex):
+    """The closed-form occluders' per-light setups (``ConvexShape.setup``) for the stack of
+    ``lights``, packed and evaluated in one kernel; kept (on the first light, as the stack) while the
+    stack (itself kept while its lights keep their parameters: ``scene.stack_lights``) and the
+    occluders are the same."""
     def make():
-        setups = Packed([c.setup(stack.p) for c in convex])
+        setups = Packed.of([c.setup(stack.p) for c in convex])
         dr.eval(setups.flat)
         return setups
-    return slot(stack, "occluder_setups").get(tuple(id(c) for c in convex), make, list(convex))
+    return slot(lights[0], f"occluder_setups_{len(lights)}").get(
+        (id(stack),) + tuple(id(c) for c in convex), make, [stack] + list(convex))
 
 
 def _sum_pieces(pieces, reach, integrate):

@@ -19,11 +19,19 @@ from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.lanes import loop_sum
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
                                           _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
-from mitsuba_airlight.model.params import Kept, kept_unchanged, one_render, slot, traverse
+from mitsuba_airlight.model.params import (Kept, collected, kept_unchanged, no_collection, one_render, provided,
+                                           slot, traverse)
 
 #: a scene without shapes passes its segments' end t = inf as a literal (see ``sample``), so that the
 #: trace folds what only bounded segments need (``scripts/kernel_profile.py``, variant ``ends traced``)
 FOLD_UNBOUNDED = True
+#: ``render`` replays each medium segment's radiance from a ``dr.freeze`` recording where the frame
+#: is traced without host reads (:meth:`AnalyticBase._segment`): its Python tracing (about 1 us per
+#: operation, 3-13k operations a light kind) is then done once per configuration, not per frame
+FREEZE_SEGMENTS = True
+#: recordings kept per integrator (the least recently used dropped beyond): a configuration is the
+#: frame key of :meth:`AnalyticBase.prepare_frame`, the medium and the ray count
+FROZEN_LIMIT = 16
 
 
 def describe(plugin) -> str:
@@ -246,14 +254,28 @@ class AnalyticBase(mi.SamplingIntegrator):
         # (Mitsuba's render(scene, index) calls render(scene, sensor) back: prepare once; a frame
         # prepared by prepare_frame() reads nothing back here)
         with one_render():            # no parameter changes within: each plugin traversed once
-            if not getattr(self, "_in_render", False) and not getattr(self, "_prepared", False):
-                self.model(scene)
-                self._refresh_occluders()
-            self._in_render = True
-            try:
+            if getattr(self, "_in_render", False):
                 return super().render(scene, sensor, seed, spp, develop, evaluate)
-            finally:
-                self._in_render = False
+            with (contextlib.nullcontext() if getattr(self, "_prepared", False) else self._render_frame(scene)) as key:
+                self._in_render, self._segment_key = True, key
+                try:
+                    return super().render(scene, sensor, seed, spp, develop, evaluate)
+                finally:
+                    self._in_render, self._segment_key = False, None
+
+    def _render_frame(self, scene):
+        """The scope of one ``render`` call not prepared by the caller: :meth:`prepare_frame` (whose
+        key lets the medium segments replay a recording, :meth:`_segment`), or with
+        :data:`FREEZE_SEGMENTS` off the model built and the occluders read (yields None)."""
+        if FREEZE_SEGMENTS:
+            return self.prepare_frame(scene)
+
+        @contextlib.contextmanager
+        def plain():
+            self.model(scene)
+            self._refresh_occluders()
+            yield None
+        return plain()
 
     # -- derivatives (mi.render(scene, params) routes dr.forward / dr.backward here) --
     #
@@ -425,8 +447,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         surface_medium = dr.zeros(mi.MediumPtr)
         at_surface = mi.Bool(False)
         for _ in range(n_iter):
-            si = scene.ray_intersect(ray, active)
-            t_end = dr.select(si.is_valid(), si.t, dr.inf)
+            si, t_end = self._intersect(scene, ray, medium, active)
             # -- segment in each medium: [0, t_end) of the current ray, in the medium it starts in
             self._add_segment_radiance(model, ray, t_end, medium, active, T_cam, L, sampler)
             # -- camera transmittance: T_cam *= e^{-sigma_t t_end} (0 past a segment to infinity)
@@ -448,9 +469,68 @@ class AnalyticBase(mi.SamplingIntegrator):
                 continue
             in_m = active & (medium == mi.MediumPtr(mm.medium))
             self.values_read = not self._value_free or dr.grad_enabled(T_cam)
-            Ls = self.segment_radiance(mm, ray.o, ray.d, mi.Float(0.0), t_end,
-                                       ray.wavelengths, in_m, sampler)
+            Ls = self._segment(mm, ray.o, ray.d, mi.Float(0.0), t_end, ray.wavelengths, in_m, sampler)
             L[in_m] += T_cam * mi.Spectrum(Ls)
+
+    #: the key of the frame being rendered (:meth:`prepare_frame`), None where its segments are traced
+    _segment_key = None
+
+    def _intersect(self, scene, ray, medium, active):
+        """(surface interaction, end t) of a stretch of the camera walk. Where the segment is
+        replayed (:meth:`_segment`), its inputs are evaluated first: the preliminary intersection is
+        evaluated with them in the same kernel, and the surface's interaction formed from it, as
+        ``scene.ray_intersect`` forms it, instead of intersecting the rays again in the surface
+        kernel (the street's 16 poles and lamps: 21 ms of a 512^2 frame)."""
+        if self._segment_key is None or dr.flag(dr.JitFlag.FreezingScope):
+            si = scene.ray_intersect(ray, active)
+            return si, dr.select(si.is_valid(), si.t, dr.inf)
+        pi = scene.ray_intersect_preliminary(ray, active=active)
+        t_end = dr.select(pi.is_valid(), pi.t, dr.inf)
+        dr.eval(pi, ray, t_end, active, medium)
+        return pi.compute_surface_interaction(ray, mi.RayFlags.All, active), t_end
+
+    def _segment(self, mm, o, d, t_a, t_b, wavelengths, active, sampler):
+        """:meth:`segment_radiance`, replayed from a ``dr.freeze`` recording where the frame allows
+        it (``render`` of a frame traced without host reads: :meth:`prepare_frame`'s key is set; not
+        inside another recording, e.g. :class:`~mitsuba_airlight.tools.frames.FrozenFrames`). The
+        recording is keyed by everything the trace decides in Python: the frame key (host values,
+        occluders), the medium, the ray count (a traced width is a literal), the integrator's
+        parameters; its inputs are the rays and the plugins whose parameters the trace reads (the
+        medium, its phase function, its lights), read afresh at each replay. A configuration Dr.Jit
+        cannot record (it raises) is traced plainly from then on (:attr:`unfrozen_because`)."""
+        key = self._segment_key
+        if key is None or dr.flag(dr.JitFlag.FreezingScope) or getattr(self, "unfrozen_because", None):
+            return self.segment_radiance(mm, o, d, t_a, t_b, wavelengths, active, sampler)
+        frozen = self.__dict__.get("_frozen_segments")
+        if frozen is None:
+            frozen = self.__dict__["_frozen_segments"] = dr.freeze(self._segment_body, limit=FROZEN_LIMIT,
+                                                                   warn_after=4 * FROZEN_LIMIT)
+        plugins = [mm.medium, mm.phase] + [lm.emitter for lm in mm.lights]
+        with collected() as slots:
+            self.segment_inputs(mm, wavelengths)
+        config = (mm, key, dr.width(o), self.values_read, mi.variant(),
+                  tuple(getattr(self, k) for k in self.described))
+        try:
+            with no_collection():
+                return frozen(plugins, slots, [s.value for s in slots], mi.Point3f(o), mi.Vector3f(d),
+                              mi.Float(t_a), mi.Float(t_b), wavelengths, mi.Bool(active), config)
+        except RuntimeError as e:             # (Dr.Jit could not record this configuration)
+            if "record" not in str(e):
+                raise
+            self.unfrozen_because = str(e).splitlines()[0]
+            return self.segment_radiance(mm, o, d, t_a, t_b, wavelengths, active, sampler)
+
+    def _segment_body(self, plugins, slots, values, o, d, t_a, t_b, wavelengths, active, config):
+        """What :meth:`_segment` records: the segment's radiance (the medium is the key's first
+        entry; no sampler: a frame with sampled visibility is not replayed), reading the kept values
+        of ``slots`` from its inputs ``values``."""
+        with provided(slots, values):
+            return mi.Spectrum(self.segment_radiance(config[0], o, d, t_a, t_b, wavelengths, active, None))
+
+    def segment_inputs(self, mm, wavelengths):
+        """Ask for the kept values (:class:`params.Slot`) that :meth:`segment_radiance` of medium
+        ``mm`` reads, so that its recording is handed them as inputs (:meth:`_segment`) rather than
+        making them anew at every replay (a kernel each). None by default."""
 
     @staticmethod
     def _cross_boundary(si, ray, medium, active, surface_si, surface_medium, at_surface):

@@ -5,6 +5,7 @@ May import: Mitsuba and Dr.Jit only.
 from __future__ import annotations
 
 import importlib
+from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
@@ -48,6 +49,7 @@ PACKET = 4
 PACKED = True
 
 
+@dataclass
 class Packed:
     """Stacked values in one flat float32 buffer, entry-major, read back per lane with packet gathers
     (:meth:`gather`).
@@ -58,26 +60,33 @@ class Packed:
     16-iteration loop over 2^18 lanes, 23.4 ms as Float gathers, 11.3 ms as packets, 7.2 ms with the
     values computed instead of read.
 
-    ``Packed(tree)``: ``tree`` as :func:`gathered`'s, every array ``n`` entries wide (evaluated here,
-    and the buffer formed by a gather from them: one more kernel). :meth:`of_entries`: one tree of
-    width-1 values per entry (a light's parameters), the buffer a select chain over them, evaluated
+    :meth:`of` ``(tree)``: ``tree`` as :func:`gathered`'s, every array ``n`` entries wide (evaluated
+    there, and the buffer formed by a gather from them: one more kernel). :meth:`of_entries`: one tree
+    of width-1 values per entry (a light's parameters), the buffer a select chain over them, evaluated
     with whatever the caller evaluates next (no kernel of its own). Leaves that are not float32
     (masks, indices, double-precision values) are gathered as before, and so is a tree that tracks a
-    gradient (the light loops are primal-only: no packet gather's adjoint is needed)."""
+    gradient (the light loops are primal-only: no packet gather's adjoint is needed).
 
-    def __init__(self, tree, entries=None):
-        self.tree = tree
-        self.leaves = [x for x in _leaves(tree) if _packable(x)]
-        self.flat = None
+    A dataclass, so that ``dr.freeze`` traverses it (a kept stack passed to a recording as an input:
+    ``AnalyticBase._segment``): the packed leaves are found again by their position in ``tree``.
+    ``flat``: the buffer (None: nothing packed); ``per``: packets per entry; ``packet``: the
+    ``Array4f`` type read."""
+    tree: object
+    flat: object = None
+    per: int = 0
+    packet: type = None
+
+    @staticmethod
+    def of(tree, entries=None) -> "Packed":
         if entries is None:
             dr.eval(_leaves(tree))      # in one kernel (a gather from a lazy array evaluates it alone)
-        comps = [c for x in self.leaves for c in _components(x)]
-        if not comps or not PACKED or dr.grad_enabled(self.leaves):
-            return
+        leaves = [x for x in _leaves(tree) if _packable(x)]
+        comps = [c for x in leaves for c in _components(x)]
+        if not comps or not PACKED or dr.grad_enabled(leaves):
+            return Packed(tree)
         F = type(comps[0])
-        self.per = -(-len(comps) // PACKET)          # packets per entry
-        self._A4 = getattr(importlib.import_module(F.__module__), "Array4f")
-        size = self.per * PACKET
+        per = -(-len(comps) // PACKET)          # packets per entry
+        size = per * PACKET
         if entries is None:
             # slot k of entry e is comps[k][e]
             n = max(dr.width(c) for c in comps)
@@ -95,13 +104,13 @@ class Packed:
                     raise ValueError(f"Packed: entry {e} has {len(mine)} float32 values, the stack {len(comps)}")
                 for k, c in enumerate(mine):
                     flat = dr.select(j == e * size + k, c, flat)
-        self.flat = flat
+        return Packed(tree, flat, per, getattr(importlib.import_module(F.__module__), "Array4f"))
 
     @staticmethod
-    def of_entries(entries, stacked_tree):
+    def of_entries(entries, stacked_tree) -> "Packed":
         """Packed from ``entries`` (per entry, a tree of width-1 values), ``stacked_tree`` the same
         values stacked (what is gathered where nothing is packed)."""
-        return Packed(stacked_tree, entries)
+        return Packed.of(stacked_tree, entries)
 
     def gather(self, idx):
         """The tree read at ``idx`` (per lane)."""
@@ -109,15 +118,9 @@ class Packed:
             return gathered(self.tree, idx)
         comps = []
         for q in range(self.per):
-            v = dr.gather(self._A4, self.flat, idx * self.per + q)
+            v = dr.gather(self.packet, self.flat, idx * self.per + q)
             comps += [v[j] for j in range(PACKET)]
-        read = {}
-        k = 0
-        for x in self.leaves:
-            m = len(_components(x))
-            read[id(x)] = _rebuilt(x, comps[k:k + m])
-            k += m
-        return _replaced(self.tree, read, idx)
+        return _replaced(self.tree, iter(comps), idx)
 
 
 def _leaves(tree):
@@ -140,11 +143,15 @@ def _rebuilt(x, comps):
     return comps[0] if dr.depth_v(x) == 1 else type(x)(*comps)
 
 
-def _replaced(tree, read, idx):
+def _replaced(tree, comps, idx):
+    """``tree`` with its packable leaves rebuilt, in order, from the packet values ``comps`` (an
+    iterator) and the others gathered at ``idx``."""
     if isinstance(tree, (list, tuple)):
-        return type(tree)(_replaced(x, read, idx) for x in tree)
+        return type(tree)(_replaced(x, comps, idx) for x in tree)
     if dr.is_array_v(tree):
-        return read[id(tree)] if id(tree) in read else dr.gather(type(tree), tree, idx)
+        if not _packable(tree):
+            return dr.gather(type(tree), tree, idx)
+        return _rebuilt(tree, [next(comps) for _ in _components(tree)])
     return tree
 
 

@@ -21,6 +21,7 @@ Imports Mitsuba only (the model's modules build on it).
 from __future__ import annotations
 
 import contextlib
+import gc
 
 import drjit as dr
 import mitsuba as mi
@@ -82,7 +83,7 @@ def per_render(owner, key, make):
     """``make()`` once per ``owner`` and ``key`` inside :func:`one_render` (outside it, every call
     makes it again). Only values made outside symbolic scopes are kept: a variable created inside a
     symbolic loop or ``if`` may not be used outside it."""
-    if _TRAVERSED is None:
+    if _TRAVERSED is None or dr.flag(dr.JitFlag.FreezingScope):
         return make()
     k = ("per_render", id(owner)) + tuple(key)
     hit = _TRAVERSED.get(k)
@@ -204,6 +205,12 @@ def keeps_across_renders() -> bool:
     return not (dr.flag(dr.JitFlag.SymbolicScope) or dr.flag(dr.JitFlag.FreezingScope))
 
 
+#: inside a recording that was handed kept values as inputs (:func:`provided`): id(slot) -> the input
+_PROVIDED = None
+#: the slots whose kept values were asked for inside :func:`collected` (None outside)
+_COLLECTED = None
+
+
 class Slot:
     """One value kept on the object that owns the slot (so it lives and goes with it: a module-level
     store would hold every scene rendered, and dropping it when full made a frame's kept values
@@ -215,12 +222,45 @@ class Slot:
     def get(self, key, make, held=()):
         """``make()``, or the kept value if it was made for an equal ``key`` (whose ids, if any, name
         objects in ``held``, kept alive with it). Only ``make()`` where nothing may be kept
-        (:func:`keeps_across_renders`)."""
+        (:func:`keeps_across_renders`), unless a recording was handed this slot's value
+        (:func:`provided`)."""
         if not keeps_across_renders():
-            return make()
+            return self._provided(make)
         if self.key is None or self.key != key:
             self.value, self.key, self.held = make(), key, held
+        if _COLLECTED is not None and self not in _COLLECTED:
+            _COLLECTED.append(self)
         return self.value
+
+    def _provided(self, make):
+        """Where nothing may be kept: the value a recording was handed for this slot, or ``make()``."""
+        hit = _PROVIDED.get(id(self)) if _PROVIDED is not None else None
+        return make() if hit is None else hit
+
+
+@contextlib.contextmanager
+def collected():
+    """Yields the list of :class:`Slot` objects whose kept values are asked for inside (in order,
+    once each): what a ``dr.freeze`` recording is to be handed (:func:`provided`)."""
+    global _COLLECTED
+    outer, _COLLECTED = _COLLECTED, []
+    try:
+        yield _COLLECTED
+    finally:
+        _COLLECTED = outer
+
+
+@contextlib.contextmanager
+def provided(slots, values):
+    """Inside a ``dr.freeze`` recording, whose inputs may be read but no array made before it: each
+    of ``slots`` returns its entry of ``values`` (the recording's own copy of the value kept outside,
+    passed as an input) instead of making its value anew in the recording."""
+    global _PROVIDED
+    outer, _PROVIDED = _PROVIDED, {id(s): v for s, v in zip(slots, values)}
+    try:
+        yield
+    finally:
+        _PROVIDED = outer
 
 
 def slot(owner, name: str) -> Slot:
@@ -234,7 +274,7 @@ def kept_unchanged(where: Slot, plugins, make, settle=None):
     evaluating its arrays). ``make()`` where nothing may be kept (:func:`keeps_across_renders`) or a
     parameter is differentiated."""
     if not keeps_across_renders():      # (before forming the state: Slot.get would make() anyway)
-        return make()
+        return where._provided(make)
     now = state(plugins)
     if now is None:
         return make()
@@ -244,3 +284,18 @@ def kept_unchanged(where: Slot, plugins, make, settle=None):
         # a second derivative pass of the same parameters would get none)
         return make()
     return where.get(key, make if settle is None else (lambda: settle(make())), held)
+
+
+@contextlib.contextmanager
+def no_collection():
+    """Python's cyclic garbage collector paused inside (a ``dr.freeze`` call): an integrator freed by
+    a collection in the middle of another's recording (Mitsuba's Python plugins go with the
+    collector, and their recordings with them) aborted the process (``tests/test_light_loop.py``, every
+    run, at its sixth test)."""
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if collecting:
+            gc.enable()

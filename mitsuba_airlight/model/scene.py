@@ -372,12 +372,16 @@ class LightParams:
     stacked (one light per entry, read back per ray by :meth:`gather`: the light loop of ``airlight``).
 
     ``p``: position; ``I0``: the intensity spectrum (a spot's on its axis); a spot's ``axis`` (unit)
-    and its ``cutoff`` and ``beam`` half-angles in radians (None for a point light)."""
+    and its ``cutoff`` and ``beam`` half-angles in radians (None for a point light); ``cos``: a spot's
+    (cos cutoff, cos beam) once formed (:meth:`cosines`); ``packed``: stacked parameters' packet
+    buffer (:func:`stack_lights`). Fields all, so that ``dr.freeze`` traverses a kept stack whole."""
     p: object
     I0: object
     axis: object = None
     cutoff: object = None
     beam: object = None
+    cos: object = None
+    packed: object = None
 
     @property
     def is_spot(self) -> bool:
@@ -389,15 +393,11 @@ class LightParams:
     def gather(self, idx) -> "LightParams":
         """The entries ``idx`` (per lane) of stacked parameters, a spot's cosines with them (formed
         on the stack, once per light: per lane, the light loop paid two ``cos`` per light and ray)."""
-        packed = self.__dict__.get("_packed")
-        if packed is None:
+        if self.packed is None:
             raise ValueError("LightParams.gather: parameters not stacked by stack_lights")
         # packet gathers (a gather per value where stack_lights could not pack them)
-        p, I0, axis, cutoff, beam, cosines = packed.gather(idx)
-        out = LightParams(p, I0, axis, cutoff, beam)
-        if self.is_spot:
-            out.__dict__["_cosines"] = cosines
-        return out
+        p, I0, axis, cutoff, beam, cosines = self.packed.gather(idx)
+        return LightParams(p, I0, axis, cutoff, beam, cosines if self.is_spot else None)
 
     def intensity(self, wl):
         """The radiant intensity toward the unit direction ``wl`` (light -> x): the spot's falloff in
@@ -422,10 +422,9 @@ class LightParams:
     def cosines(self):
         """(cos cutoff, cos beam) of a spot, formed once per parameter set (f is evaluated at every
         fit node: once, they are traced once)."""
-        c = self.__dict__.get("_cosines")
-        if c is None:
-            c = self.__dict__["_cosines"] = (dr.cos(self.cutoff), dr.cos(self.beam))
-        return c
+        if self.cos is None:
+            self.cos = (dr.cos(self.cutoff), dr.cos(self.beam))
+        return self.cos
 
     def cones(self, beam_edge: bool):
         """The spot's (cutoff, beam) :class:`~mitsuba_airlight.core.light.Cone` (beam None without a
@@ -473,7 +472,7 @@ def _stacked_params(prms, as_spots: bool) -> LightParams:
     vals = {k: [getattr(q, k) for q in prms] for k in names}
     out = LightParams(*(None if vals[k][0] is None else stacked(vals[k]) for k in names))
     tree = lambda q: [q.p, q.I0, q.axis, q.cutoff, q.beam, q.cosines() if q.is_spot else None]  # noqa: E731
-    packed = out.__dict__["_packed"] = Packed.of_entries([tree(q) for q in prms], tree(out))
+    packed = out.packed = Packed.of_entries([tree(q) for q in prms], tree(out))
     # one kernel: the buffer where it is packed (the stacked fields, of another width, would be a
     # kernel of their own; read through the buffer, they stay lazy), else the fields
     dr.eval(packed.flat if packed.flat is not None else (out.fields(), out.cosines() if out.is_spot else ()))

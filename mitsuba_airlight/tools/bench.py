@@ -18,8 +18,10 @@ Method (issue 7)
   never the reference). For scenes with a single point light in unbounded fog (point_fog, hg_halo) it is
   checked against the float64 quadrature :func:`mitsuba_airlight.reference.inscatter` on
   ``--check-rays`` (100) pixel-centre rays; the agreement is reported in ``bench.md``.
-* **Frame-time targets** (512×512, 1 spp, ``mi.render``, kernels cached): each integrator's frame time
-  is the median of interleaved rounds, divided by the ``floor`` integrator's measured in the same rounds.
+* **Frame-time targets** (512×512, 1 spp, ``mi.render``, kernels cached; airlight's medium segments
+  replayed from their recordings after the first frame, ``AnalyticBase._segment``): each integrator's
+  frame time is the median of interleaved rounds, divided by the ``floor`` integrator's measured in the
+  same rounds.
   The same frames frozen (:class:`~mitsuba_airlight.tools.frames.FrozenFrames`: ``dr.freeze`` replays
   the recorded kernel launches, no Python tracing), ``airlight``'s against the floor's, both frozen,
   are measured in a process of their own per scene (a recording fails while other scenes are alive,
@@ -572,7 +574,7 @@ def run_targets(args, results: dict) -> list[dict]:
                      "measured": f"{ratio:.2f}×", "met": ratio <= target,
                      "note": (f"floor {fmt_t(ft['floor']['median_s'])} ({ft['floor']['launches']} launches), "
                               f"airlight {fmt_t(ft['airlight']['median_s'])} ({ft['airlight']['launches']} "
-                              f"launches per frame; first call "
+                              f"launches per frame, its medium segments replayed; first call, recording them: "
                               f"{fmt_t(ft['airlight']['first_s'])}){extra}" + (f"; {note}" if note else ""))})
         if args.frozen:
             rows.append(_frozen_row(name, target, R, rounds))

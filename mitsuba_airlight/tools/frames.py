@@ -26,6 +26,8 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from mitsuba_airlight.model.params import no_collection as _no_collection
+
 
 class FrozenFrames:
     """``frames(seed)`` renders ``scene`` with ``integrator`` (default: the scene's) at ``spp``
@@ -58,7 +60,7 @@ class FrozenFrames:
                 try:
                     # (Dr.Jit 1.5 aborts the process when a recording meets the kernel history's
                     # host callback; a literal seed would record every frame anew)
-                    with dr.scoped_set_flag(dr.JitFlag.KernelHistory, False):
+                    with dr.scoped_set_flag(dr.JitFlag.KernelHistory, False), _no_collection():
                         return self._fn(self.scene, dr.opaque(mi.UInt32, seed), key)
                 except RuntimeError as e:        # Dr.Jit could not record this scene's frame
                     if "record" not in str(e):

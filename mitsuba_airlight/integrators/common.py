@@ -249,6 +249,18 @@ class AnalyticBase(mi.SamplingIntegrator):
         return [(mask & lit, a, b) for a, b, lit in zip(iv.t_in, iv.t_out, iv.lit)]
 
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        n = self.segment_recordings()
+        img = self._render_once(scene, sensor, seed, spp, develop, evaluate)
+        if self.segment_recordings() != n and not getattr(self, "_in_render", False):
+            # the frame that recorded its segments traced its other kernels (the film's) around the
+            # recording, and they differ from the next frames': those compiled at the second frame
+            # (tests/test_long_runs.py). Rendered again, replayed, the next frames' kernels are
+            # compiled now (the recording frame costs a replayed frame more)
+            del img
+            img = self._render_once(scene, sensor, seed, spp, develop, evaluate)
+        return img
+
+    def _render_once(self, scene, sensor, seed, spp, develop, evaluate):
         # Build and validate the scene model before tracing: doing it inside the first sample()
         # call changed that trace (host reads mid-trace), so render 2 compiled a second kernel.
         # (Mitsuba's render(scene, index) calls render(scene, sensor) back: prepare once; a frame
@@ -262,6 +274,11 @@ class AnalyticBase(mi.SamplingIntegrator):
                     return super().render(scene, sensor, seed, spp, develop, evaluate)
                 finally:
                     self._in_render, self._segment_key = False, None
+
+    def segment_recordings(self) -> int:
+        """How many times this integrator recorded its medium segments (:meth:`_segment`)."""
+        frozen = self.__dict__.get("_frozen_segments")
+        return 0 if frozen is None else frozen.n_recordings
 
     def _render_frame(self, scene):
         """The scope of one ``render`` call not prepared by the caller: :meth:`prepare_frame` (whose

@@ -6,7 +6,8 @@ off), one recording per configuration; parameters that are Dr.Jit values (a ligh
 pose, the medium's sigma_t) change the replayed image as they change a traced one without a new
 recording; a change the trace decides in Python (HG g across the peak split, a spot's cutoff angle)
 and a change of the ray count record again, and are right; frames that cannot be traced without host
-reads (a light path through another medium) are not replayed, and of a differentiated render only the
+reads (a light path through another medium) and the exact path of a point light in isotropic fog are not
+replayed, and of a differentiated render only the
 primal image is (Mitsuba renders it with gradients suspended); a
 configuration Dr.Jit cannot record is traced, and still right.
 """
@@ -42,7 +43,7 @@ def _recordings(integ) -> int:
     return 0 if frozen is None else frozen.n_recordings
 
 
-@pytest.mark.parametrize("name", ["point_fog", "hg_halo", "spot_floor", "lighthouse", "street", "shafts_window"])
+@pytest.mark.parametrize("name", ["thin", "hg_halo", "spot_floor", "lighthouse", "street", "shafts_window"])
 def test_replayed_segments_equal_traced_frames(name, monkeypatch):
     scene = mi.load_file(str(SCENES / f"{name}.xml"), res_x=24, res_y=16)
     integ = mi.load_dict({"type": "airlight"})
@@ -102,13 +103,15 @@ def test_a_new_ray_count_records_again(monkeypatch):
     assert _close(img, _traced(scene, monkeypatch, spp=2))
 
 
-def test_frames_with_host_reads_are_traced(monkeypatch):
-    """A light path through another medium (per-light kernels that compact their rays) traces its
-    segments (no recording), as it did."""
-    tank = mi.load_file(str(SCENES / "fog_tank.xml"), res_x=16, res_y=16)
+@pytest.mark.parametrize("name", ["fog_tank", "point_fog"])
+def test_frames_with_host_reads_or_a_short_trace_are_traced(name, monkeypatch):
+    """A light path through another medium (per-light kernels that compact their rays) and the exact
+    path of one point light in isotropic fog (a trace cheaper than a replay's evaluated inputs) trace
+    their segments (no recording), as they did."""
+    scene = mi.load_file(str(SCENES / f"{name}.xml"), res_x=16, res_y=16)
     integ = mi.load_dict({"type": "airlight"})
-    img = _frame(tank, integ, monkeypatch=monkeypatch)
-    assert _recordings(integ) == 0 and _close(img, _traced(tank, monkeypatch))
+    img = _frame(scene, integ, monkeypatch=monkeypatch)
+    assert _recordings(integ) == 0 and _close(img, _traced(scene, monkeypatch))
 
 
 @pytest.mark.parametrize("frozen", [True, False])
@@ -139,7 +142,7 @@ def test_a_differentiated_render_replays_only_its_primal(frozen, monkeypatch):
 def test_a_configuration_that_cannot_be_recorded_is_traced(monkeypatch):
     """Where Dr.Jit refuses to record (here: the segment reads an evaluated array that is not among the
     recording's inputs), the frame is traced instead, from then on, and the reason is kept."""
-    scene = mi.load_file(str(SCENES / "point_fog.xml"), res_x=16, res_y=16)
+    scene = mi.load_file(str(SCENES / "hg_halo.xml"), res_x=16, res_y=16)
     integ = mi.load_dict({"type": "airlight"})
     want = _frame(scene, integ, frozen=False, monkeypatch=monkeypatch)
     outside = dr.opaque(mi.Float, 1.0)

@@ -197,6 +197,13 @@ class AirlightIntegrator(AnalyticBase):
             self._add_light(total, mm, lm, *_stacked(pieces, n), o, d, wavelengths, med)
         return dr.select(active, total, 0.0)
 
+    def replays(self, mm) -> bool:
+        """Not the exact path of one point light in an isotropic medium (no fit, no loop): its trace
+        (point_fog: 513 operations against hg_halo's 2778) costs less than evaluating its segments
+        apart (``scripts/kernel_profile.py scenes/point_fog.xml``, variant ``segments traced``: 14.7
+        ms a frame traced, 15.2 ms replayed, against hg_halo's 25.6 and 22.6 ms; 512^2, one run)."""
+        return not (self._single_point(mm) and mm.isotropic)
+
     def segment_inputs(self, mm, wavelengths):
         """The kept values :meth:`segment_radiance` reads: each light loop's stack and occluder
         setups (a single point light's parameters are made at the rays' width, in the kernel)."""

@@ -516,7 +516,8 @@ class AnalyticBase(mi.SamplingIntegrator):
         medium, its phase function, its lights), read afresh at each replay. A configuration Dr.Jit
         cannot record (it raises) is traced plainly from then on (:attr:`unfrozen_because`)."""
         key = self._segment_key
-        if key is None or dr.flag(dr.JitFlag.FreezingScope) or getattr(self, "unfrozen_because", None):
+        if key is None or dr.flag(dr.JitFlag.FreezingScope) or getattr(self, "unfrozen_because", None) or \
+                not self.replays(mm):
             return self.segment_radiance(mm, o, d, t_a, t_b, wavelengths, active, sampler)
         frozen = self.__dict__.get("_frozen_segments")
         if frozen is None:
@@ -543,6 +544,12 @@ class AnalyticBase(mi.SamplingIntegrator):
         of ``slots`` from its inputs ``values``."""
         with provided(slots, values):
             return mi.Spectrum(self.segment_radiance(config[0], o, d, t_a, t_b, wavelengths, active, None))
+
+    def replays(self, mm) -> bool:
+        """Whether the segments of medium ``mm`` are worth replaying (:meth:`_segment`): a replay saves
+        their tracing but evaluates their inputs and radiance apart from the camera's and the film's
+        kernels. Yes by default."""
+        return True
 
     def segment_inputs(self, mm, wavelengths):
         """Ask for the kept values (:class:`params.Slot`) that :meth:`segment_radiance` of medium

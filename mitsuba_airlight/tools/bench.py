@@ -435,7 +435,9 @@ def frame_times(scene, integrators: dict, rounds: int, seed: int = 0, count_laun
         frame(integ)
         first[k] = time.perf_counter() - t
     for k, integ in integrators.items():
-        launches[k] = kernel_launches(lambda: frame(integ)) if count_launches else None
+        # (twice: Dr.Jit's flags are part of a recording's key, so airlight's first frame under the
+        # kernel history records its segments again, and renders twice)
+        launches[k] = [kernel_launches(lambda: frame(integ)) for _ in range(2)][1] if count_launches else None
     for r in range(rounds):
         for k, integ in integrators.items():
             t = time.perf_counter()

@@ -572,12 +572,14 @@ def run_targets(args, results: dict) -> list[dict]:
         if "airlight_noshadow" in ft:
             extra = (f"; without shadows (wrong here) "
                      f"{ft['airlight_noshadow']['median_s'] / ft['floor']['median_s']:.1f}×")
+        how = ("its medium segments replayed; first call, recording them:" if integs["airlight"].segment_recordings()
+               else "its medium segments traced; first call")
         rows.append({"what": f"{name}: airlight / floor frame time", "target": f"≤ {target:g}×",
                      "measured": f"{ratio:.2f}×", "met": ratio <= target,
                      "note": (f"floor {fmt_t(ft['floor']['median_s'])} ({ft['floor']['launches']} launches), "
                               f"airlight {fmt_t(ft['airlight']['median_s'])} ({ft['airlight']['launches']} "
-                              f"launches per frame, its medium segments replayed; first call, recording them: "
-                              f"{fmt_t(ft['airlight']['first_s'])}){extra}" + (f"; {note}" if note else ""))})
+                              f"launches per frame, {how} {fmt_t(ft['airlight']['first_s'])}){extra}"
+                              + (f"; {note}" if note else ""))})
         if args.frozen:
             rows.append(_frozen_row(name, target, R, rounds))
     if not args.target_scenes or "hg_halo" in args.target_scenes:

@@ -152,3 +152,20 @@ def test_a_configuration_that_cannot_be_recorded_is_traced(monkeypatch):
     assert integ.unfrozen_because and "record" in integ.unfrozen_because
     assert _close(got, want)
     assert _close(_frame(scene, integ, seed=0, monkeypatch=monkeypatch), want)
+
+
+def test_a_key_that_changes_at_every_frame_stops_the_replays(monkeypatch):
+    """HG g animated frame by frame (a held host value, part of the key): each frame would record anew
+    and render twice; after ``common.RECORDING_STREAK`` such frames the segments are traced, and every
+    frame equals the traced one."""
+    scene = mi.load_file(str(SCENES / "hg_halo.xml"), res_x=16, res_y=16)
+    integ = scene.integrator()
+    params = mi.traverse(scene)
+    g = [k for k in params.keys() if k.endswith("phase_function.g")][0]
+    for j, value in enumerate(np.linspace(0.6, 0.8, common.RECORDING_STREAK + 2)):
+        params[g] = float(value)
+        params.update()
+        img = _frame(scene, integ, monkeypatch=monkeypatch)
+        assert _close(img, _traced(scene, monkeypatch)), j
+    assert integ.unfrozen_because and "in a row" in integ.unfrozen_because
+    assert _recordings(integ) == 0          # (cleared when the replays stopped)

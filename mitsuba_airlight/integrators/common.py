@@ -32,6 +32,9 @@ FREEZE_SEGMENTS = True
 #: recordings kept per integrator (the least recently used dropped beyond): a configuration is the
 #: frame key of :meth:`AnalyticBase.prepare_frame`, the medium and the ray count
 FROZEN_LIMIT = 16
+#: frames in a row that record their segments anew after which an integrator traces them from then
+#: on (a parameter that keys the recording, e.g. HG g or a spot's angles, animated frame by frame)
+RECORDING_STREAK = 3
 
 
 def describe(plugin) -> str:
@@ -251,14 +254,24 @@ class AnalyticBase(mi.SamplingIntegrator):
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
         n = self.segment_recordings()
         img = self._render_once(scene, sensor, seed, spp, develop, evaluate)
-        if self.segment_recordings() != n and not getattr(self, "_in_render", False):
-            # the frame that recorded its segments traced its other kernels (the film's) around the
-            # recording, and they differ from the next frames': those compiled at the second frame
-            # (tests/test_long_runs.py). Rendered again, replayed, the next frames' kernels are
-            # compiled now (the recording frame costs a replayed frame more)
-            del img
-            img = self._render_once(scene, sensor, seed, spp, develop, evaluate)
-        return img
+        if getattr(self, "_in_render", False):
+            return img
+        if self.segment_recordings() == n:
+            self._recording_streak = 0
+            return img
+        self._recording_streak = getattr(self, "_recording_streak", 0) + 1
+        if self._recording_streak >= RECORDING_STREAK:
+            # (a recording frame costs about two traced frames: a parameter that keys the recording,
+            # changed at every frame, made every frame one)
+            self.unfrozen_because = (f"the medium segments recorded again in {RECORDING_STREAK} frames in a "
+                                     f"row (a value the trace decides in Python changes at every frame)")
+            self._frozen_segments.clear()
+            return img
+        # the frame that recorded its segments traced its other kernels (the film's) around the
+        # recording, and they differ from the next frames': those compiled at the second frame
+        # (tests/test_long_runs.py). Rendered again, replayed, the next frames' kernels are compiled now
+        del img
+        return self._render_once(scene, sensor, seed, spp, develop, evaluate)
 
     def _render_once(self, scene, sensor, seed, spp, develop, evaluate):
         # Build and validate the scene model before tracing: doing it inside the first sample()

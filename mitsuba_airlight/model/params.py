@@ -290,8 +290,8 @@ def kept_unchanged(where: Slot, plugins, make, settle=None):
 def no_collection():
     """Python's cyclic garbage collector paused inside (a ``dr.freeze`` call): an integrator freed by
     a collection in the middle of another's recording (Mitsuba's Python plugins go with the
-    collector, and their recordings with them) aborted the process (``tests/test_light_loop.py``, every
-    run, at its sixth test)."""
+    collector, and their recordings with them) aborted the process (``tests/test_light_loop.py``, at its
+    sixth test, in both runs before the pause)."""
     collecting = gc.isenabled()
     gc.disable()
     try:

@@ -39,8 +39,7 @@ def _close(a, b, tol=1e-6):
 
 
 def _recordings(integ) -> int:
-    frozen = integ.__dict__.get("_frozen_segments")
-    return 0 if frozen is None else frozen.n_recordings
+    return integ.segment_recordings()
 
 
 @pytest.mark.parametrize("name", ["thin", "hg_halo", "spot_floor", "lighthouse", "street", "shafts_window"])
@@ -169,3 +168,21 @@ def test_a_key_that_changes_at_every_frame_stops_the_replays(monkeypatch):
         assert _close(img, _traced(scene, monkeypatch)), j
     assert integ.unfrozen_because and "in a row" in integ.unfrozen_because
     assert _recordings(integ) == 0          # (cleared when the replays stopped)
+
+
+def test_frames_whose_segments_are_traced_launch_what_the_floor_launches(monkeypatch):
+    """Once the replays stopped (spot_floor, HG g animated frame by frame), the intersection is not
+    evaluated apart either: a frame launches as many kernels as the floor's."""
+    from mitsuba_airlight.tools.bench import kernel_launches
+    scene, integ, params = _spot_floor(monkeypatch)
+    g = [k for k in params.keys() if k.endswith("phase_function.g")][0]
+    for value in np.linspace(0.6, 0.8, common.RECORDING_STREAK + 1):
+        params[g] = float(value)
+        params.update()
+        _frame(scene, integ, monkeypatch=monkeypatch)
+    assert integ.unfrozen_because
+    floor = mi.load_dict({"type": "floor"})
+    kernel_launches(lambda: mi.render(scene, integrator=floor, spp=1))
+    kernel_launches(lambda: mi.render(scene, integrator=integ, spp=1))
+    n = kernel_launches(lambda: mi.render(scene, integrator=integ, spp=1))
+    assert n == kernel_launches(lambda: mi.render(scene, integrator=floor, spp=1))

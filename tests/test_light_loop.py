@@ -242,4 +242,4 @@ def test_unchanged_frame_launches_what_the_floor_launches(name, frozen, monkeypa
     n = kernel_launches(lambda: mi.render(scene, integrator=integ, spp=1))
     n_floor = kernel_launches(lambda: mi.render(scene, integrator=floor, spp=1))
     assert n == n_floor + (2 if frozen else 0), (n, n_floor)
-    assert not frozen or integ._frozen_segments.n_recordings == 1
+    assert integ.segment_recordings() == (1 if frozen else 0)

@@ -477,7 +477,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         surface_medium = dr.zeros(mi.MediumPtr)
         at_surface = mi.Bool(False)
         for _ in range(n_iter):
-            si, t_end = self._intersect(scene, ray, medium, active)
+            si, t_end = self._intersect(scene, model, ray, medium, active)
             # -- segment in each medium: [0, t_end) of the current ray, in the medium it starts in
             self._add_segment_radiance(model, ray, t_end, medium, active, T_cam, L, sampler)
             # -- camera transmittance: T_cam *= e^{-sigma_t t_end} (0 past a segment to infinity)
@@ -505,13 +505,13 @@ class AnalyticBase(mi.SamplingIntegrator):
     #: the key of the frame being rendered (:meth:`prepare_frame`), None where its segments are traced
     _segment_key = None
 
-    def _intersect(self, scene, ray, medium, active):
-        """(surface interaction, end t) of a stretch of the camera walk. Where the segment is
-        replayed (:meth:`_segment`), its inputs are evaluated first: the preliminary intersection is
+    def _intersect(self, scene, model, ray, medium, active):
+        """(surface interaction, end t) of a stretch of the camera walk. Where a segment is replayed
+        (:meth:`_replayed`), its inputs are evaluated first: the preliminary intersection is
         evaluated with them in the same kernel, and the surface's interaction formed from it, as
         ``scene.ray_intersect`` forms it, instead of intersecting the rays again in the surface
         kernel (the street's 16 poles and lamps: 21 ms of a 512^2 frame)."""
-        if self._segment_key is None or dr.flag(dr.JitFlag.FreezingScope):
+        if not any(self._replayed(mm) for mm in model.media if mm.lights):
             si = scene.ray_intersect(ray, active)
             return si, dr.select(si.is_valid(), si.t, dr.inf)
         pi = scene.ray_intersect_preliminary(ray, active=active)
@@ -521,16 +521,12 @@ class AnalyticBase(mi.SamplingIntegrator):
 
     def _segment(self, mm, o, d, t_a, t_b, wavelengths, active, sampler):
         """:meth:`segment_radiance`, replayed from a ``dr.freeze`` recording where the frame allows
-        it (``render`` of a frame traced without host reads: :meth:`prepare_frame`'s key is set; not
-        inside another recording, e.g. :class:`~mitsuba_airlight.tools.frames.FrozenFrames`). The
-        recording is keyed by everything the trace decides in Python: the frame key (host values,
-        occluders), the medium, the ray count (a traced width is a literal), the integrator's
+        it (:meth:`_replayed`). The recording is keyed by everything the trace decides in Python:
+        the frame key (host values, occluders), the medium, the ray count (a traced width is a literal), the integrator's
         parameters; its inputs are the rays and the plugins whose parameters the trace reads (the
         medium, its phase function, its lights), read afresh at each replay. A configuration Dr.Jit
         cannot record (it raises) is traced plainly from then on (:attr:`unfrozen_because`)."""
-        key = self._segment_key
-        if key is None or dr.flag(dr.JitFlag.FreezingScope) or getattr(self, "unfrozen_because", None) or \
-                not self.replays(mm):
+        if not self._replayed(mm):
             return self.segment_radiance(mm, o, d, t_a, t_b, wavelengths, active, sampler)
         frozen = self.__dict__.get("_frozen_segments")
         if frozen is None:
@@ -539,8 +535,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         plugins = [mm.medium, mm.phase] + [lm.emitter for lm in mm.lights]
         with collected() as slots:
             self.segment_inputs(mm, wavelengths)
-        config = (mm, key, dr.width(o), self.values_read, mi.variant(),
-                  tuple(getattr(self, k) for k in self.described))
+        config = (mm, self._segment_key, dr.width(o), mi.variant(), tuple(getattr(self, k) for k in self.described))
         try:
             with no_collection():
                 return frozen(plugins, slots, [s.value for s in slots], mi.Point3f(o), mi.Vector3f(d),
@@ -550,6 +545,14 @@ class AnalyticBase(mi.SamplingIntegrator):
                 raise
             self.unfrozen_because = str(e).splitlines()[0]
             return self.segment_radiance(mm, o, d, t_a, t_b, wavelengths, active, sampler)
+
+    def _replayed(self, mm) -> bool:
+        """Whether this frame replays the segments of medium ``mm`` (:meth:`_segment`): a ``render``
+        of a frame traced without host reads (:meth:`prepare_frame`'s key is set), not inside another
+        recording (e.g. :class:`~mitsuba_airlight.tools.frames.FrozenFrames`), replays not stopped
+        (:attr:`unfrozen_because`) and worth it for ``mm`` (:meth:`replays`)."""
+        return self._segment_key is not None and not dr.flag(dr.JitFlag.FreezingScope) and \
+            not getattr(self, "unfrozen_because", None) and self.replays(mm)
 
     def _segment_body(self, plugins, slots, values, o, d, t_a, t_b, wavelengths, active, config):
         """What :meth:`_segment` records: the segment's radiance (the medium is the key's first

@@ -7,9 +7,8 @@ pose, the medium's sigma_t) change the replayed image as they change a traced on
 recording; a change the trace decides in Python (HG g across the peak split, a spot's cutoff angle)
 and a change of the ray count record again, and are right; frames that cannot be traced without host
 reads (a light path through another medium) and the exact path of a point light in isotropic fog are not
-replayed, and of a differentiated render only the
-primal image is (Mitsuba renders it with gradients suspended); a
-configuration Dr.Jit cannot record is traced, and still right.
+replayed (a differentiated render: ``tests/test_frozen_frames.py``); a configuration Dr.Jit cannot
+record is traced, and still right.
 """
 from __future__ import annotations
 
@@ -27,6 +26,13 @@ mitsuba_airlight.register("llvm_ad_rgb")
 from mitsuba_airlight.integrators import common  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
+
+
+@pytest.fixture(autouse=True)
+def _segments_alone(monkeypatch):
+    """Frames not replayed whole (``common.FREEZE_FRAMES``, ``tests/test_frozen_frames.py``): here
+    the segments replay inside traced frames."""
+    monkeypatch.setattr(common, "FREEZE_FRAMES", False)
 
 
 def _frame(scene, integ, seed=0, spp=1, frozen=True, monkeypatch=None):
@@ -111,31 +117,6 @@ def test_frames_with_host_reads_or_a_short_trace_are_traced(name, monkeypatch):
     integ = mi.load_dict({"type": "airlight"})
     img = _frame(scene, integ, monkeypatch=monkeypatch)
     assert _recordings(integ) == 0 and _close(img, _traced(scene, monkeypatch))
-
-
-@pytest.mark.parametrize("frozen", [True, False])
-def test_a_differentiated_render_replays_only_its_primal(frozen, monkeypatch):
-    """``mi.render(scene, params)`` with sigma_t differentiated: Mitsuba renders the primal image with
-    gradients suspended (replayed where the switch is on) and traces the derivative pass itself; image
-    and gradient equal the traced ones."""
-    scene, integ, params = _spot_floor(monkeypatch)
-    monkeypatch.setattr(common, "FREEZE_SEGMENTS", frozen)
-    key = [k for k in params.keys() if k.endswith("sigma_t.value.value")][0]
-    dr.enable_grad(params[key])
-    params.update()
-    img = mi.render(scene, params, integrator=integ, spp=1, seed=0)
-    dr.backward(dr.sum(img, axis=None))
-    grad = np.array(dr.grad(params[key]))
-    scene2 = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=24, res_y=16)
-    p2 = mi.traverse(scene2)
-    monkeypatch.setattr(common, "FREEZE_SEGMENTS", False)
-    dr.enable_grad(p2[key])
-    p2.update()
-    img2 = mi.render(scene2, p2, integrator=mi.load_dict({"type": "airlight"}), spp=1, seed=0)
-    dr.backward(dr.sum(img2, axis=None))
-    assert _close(np.array(img), np.array(img2))
-    assert np.all(np.isfinite(grad)) and np.allclose(grad, np.array(dr.grad(p2[key])), rtol=1e-5)
-    assert _recordings(integ) == (2 if frozen else 1)
 
 
 def test_a_configuration_that_cannot_be_recorded_is_traced(monkeypatch):

@@ -19,8 +19,8 @@ from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.lanes import loop_sum
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
                                           _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
-from mitsuba_airlight.model.params import (Kept, collected, kept_unchanged, no_collection, one_render, provided,
-                                           slot, traverse)
+from mitsuba_airlight.model.params import (Kept, collected, kept_unchanged, literals, no_collection, one_render,
+                                           provided, slot, traverse)
 
 #: a scene without shapes passes its segments' end t = inf as a literal (see ``sample``), so that the
 #: trace folds what only bounded segments need (``scripts/kernel_profile.py``, variant ``ends traced``)
@@ -29,6 +29,9 @@ FOLD_UNBOUNDED = True
 #: is traced without host reads (:meth:`AnalyticBase._segment`): its Python tracing (about 1 us per
 #: operation, 3-13k operations a light kind) is then done once per configuration, not per frame
 FREEZE_SEGMENTS = True
+#: ``render`` replays the whole frame (camera rays, segments, surfaces, film) from a ``dr.freeze``
+#: recording where it can (:meth:`AnalyticBase._render_replayed`), and else the medium segments alone
+FREEZE_FRAMES = True
 #: recordings kept per integrator (the least recently used dropped beyond): a configuration is the
 #: frame key of :meth:`AnalyticBase.prepare_frame`, the medium and the ray count
 FROZEN_LIMIT = 16
@@ -44,6 +47,31 @@ def describe(plugin) -> str:
     takes one base, no mixin.)"""
     fields = ", ".join(f"{k} = {getattr(plugin, k)!r}" for k in plugin.described)
     return f"{type(plugin).__name__}[{fields}]"
+
+
+class RecordingKey:
+    """A ``dr.freeze`` recording's key passed as one value: Dr.Jit traverses a tuple (or a dataclass)
+    passed to a frozen function element by element at every call, and compares an object it cannot
+    traverse by its hash and equality (hashed once here)."""
+    __slots__ = ("values", "_hash")
+
+    def __init__(self, *values):
+        self.values, self._hash = values, hash(tuple(_hashable(v) for v in values))
+
+    def __hash__(self):
+        return self._hash
+
+    def __eq__(self, other):
+        return isinstance(other, RecordingKey) and self._hash == other._hash and self.values == other.values
+
+
+def _hashable(value):
+    """``value``, or its identity where it has no hash (a dataclass such as the medium's model)."""
+    try:
+        hash(value)
+        return value
+    except TypeError:
+        return ("id", id(value))
 
 
 class AnalyticBase(mi.SamplingIntegrator):
@@ -156,7 +184,8 @@ class AnalyticBase(mi.SamplingIntegrator):
                     held = holding.enter_context(model.hold_host_values())
                     self._gradients = tracks_gradients(traverse(scene))
                     self._refresh_occluders()
-                    key = (held, tuple(self._occluder_key(lm) for lm in model.lights))
+                    # (the scene's parameters that are not Dr.Jit variables: literals in the trace)
+                    key = (held, tuple(self._occluder_key(lm) for lm in model.lights), literals(scene))
                     self._prepared = self.traces_without_host_reads(model)
                 try:
                     yield key if self._prepared else None
@@ -252,6 +281,10 @@ class AnalyticBase(mi.SamplingIntegrator):
         return [(mask & lit, a, b) for a, b, lit in zip(iv.t_in, iv.t_out, iv.lit)]
 
     def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        if not getattr(self, "_in_render", False):
+            img = self._render_replayed(scene, sensor, seed, spp, develop, evaluate)
+            if img is not None:
+                return img
         n = self.segment_recordings()
         img = self._render_once(scene, sensor, seed, spp, develop, evaluate)
         if getattr(self, "_in_render", False):
@@ -272,6 +305,84 @@ class AnalyticBase(mi.SamplingIntegrator):
         # (tests/test_long_runs.py). Rendered again, replayed, the next frames' kernels are compiled now
         del img
         return self._render_once(scene, sensor, seed, spp, develop, evaluate)
+
+    #: why this integrator's frames are no longer replayed whole (:meth:`_render_replayed`), if so
+    frames_unfrozen_because = None
+
+    def _render_replayed(self, scene, sensor, seed, spp, develop, evaluate):
+        """The frame replayed whole from a ``dr.freeze`` recording of :meth:`_render_once` (camera
+        rays, medium segments, surfaces, film), or None where it is not: then :meth:`render` traces it
+        (and replays its medium segments, :meth:`_segment`). Keyed by :meth:`prepare_frame`'s key
+        (which holds the scene's literal parameters: clip distances, film size and crop), the
+        sensor, the sample count and the integrator's parameters; the scene, the sensor and the seed
+        are its inputs. Not replayed: frames with host reads (the key is None), inside another
+        recording (:class:`~mitsuba_airlight.tools.frames.FrozenFrames`), under Dr.Jit's kernel history
+        (a recording that meets its host callback aborts the process), an undeveloped film, and
+        after :data:`RECORDING_STREAK` frames in a row that recorded. (``mi.render`` asks for an
+        unevaluated image: a replay's is evaluated.)"""
+        if not FREEZE_FRAMES or self.frames_unfrozen_because or not develop or \
+                dr.flag(dr.JitFlag.FreezingScope) or dr.flag(dr.JitFlag.KernelHistory):
+            return None
+        if isinstance(sensor, int):
+            sensor = scene.sensors()[sensor]
+        with self.prepare_frame(scene) as key:
+            if key is None:
+                return None
+            frozen = self.__dict__.get("_frozen_frames")
+            if frozen is None:
+                frozen = self.__dict__["_frozen_frames"] = dr.freeze(self._frame_body, limit=FROZEN_LIMIT,
+                                                                     warn_after=4 * FROZEN_LIMIT)
+            spp = spp if spp else sensor.sampler().sample_count()
+            config = RecordingKey(key, spp, evaluate, self._sensor_key(sensor), mi.variant(),
+                                  tuple(getattr(self, k) for k in self.described))
+            with collected() as slots:
+                self.frame_inputs(self.model(scene))
+            n = frozen.n_recordings
+            try:
+                with no_collection():
+                    img = frozen(scene, sensor, dr.opaque(mi.UInt32, seed), slots, [s.value for s in slots], config)
+            except RuntimeError as e:         # (Dr.Jit could not record this frame)
+                if "record" not in str(e):
+                    raise
+                self.frames_unfrozen_because = str(e).splitlines()[0]
+                return None
+        self._frame_streak = getattr(self, "_frame_streak", 0) + 1 if frozen.n_recordings > n else 0
+        if self._frame_streak >= RECORDING_STREAK:
+            self.frames_unfrozen_because = (f"the frame recorded again in {RECORDING_STREAK} frames in a row "
+                                            f"(a value the trace decides in Python changes at every frame)")
+            frozen.clear()
+        return img
+
+    @staticmethod
+    def _sensor_key(sensor) -> tuple:
+        """What a frame's trace takes of ``sensor`` as literals (it may not be one of the scene's):
+        its parameters that are not Dr.Jit variables (clip distances, film size and crop), and the
+        kinds of its film, reconstruction filter and sampler."""
+        film = sensor.film()
+        return (literals(sensor), sensor.class_name(), film.class_name(), film.rfilter().class_name(),
+                film.rfilter().radius(), sensor.sampler().class_name())
+
+    def _frame_body(self, scene, sensor, seed, slots, values, config):
+        """What :meth:`_render_replayed` records: one frame, its medium segments traced in it,
+        reading the kept values of ``slots`` from its inputs ``values``."""
+        with provided(slots, values):
+            return self._render_once(scene, sensor, seed, config.values[1], True, config.values[2])
+
+    def frame_inputs(self, model):
+        """Ask for the kept values (:class:`params.Slot`) a frame reads, so that its recording is
+        handed them as inputs (:meth:`_render_replayed`) rather than making them anew at every replay
+        (a kernel each): every medium's :meth:`segment_inputs`, and the surfaces' light stack."""
+        wavelengths = mi.Color0f()
+        for mm in model.media:
+            if mm.lights:
+                self.segment_inputs(mm, wavelengths)
+        if model.has_surfaces() and len(model.lights) > 1 and self.loops_lights(wavelengths):
+            stack_lights(model.lights, wavelengths, as_spots=True)
+
+    def frame_recordings(self) -> int:
+        """How many times this integrator recorded a whole frame (:meth:`_render_replayed`)."""
+        frozen = self.__dict__.get("_frozen_frames")
+        return 0 if frozen is None else frozen.n_recordings
 
     def _render_once(self, scene, sensor, seed, spp, develop, evaluate):
         # Build and validate the scene model before tracing: doing it inside the first sample()
@@ -535,7 +646,8 @@ class AnalyticBase(mi.SamplingIntegrator):
         plugins = [mm.medium, mm.phase] + [lm.emitter for lm in mm.lights]
         with collected() as slots:
             self.segment_inputs(mm, wavelengths)
-        config = (mm, self._segment_key, dr.width(o), mi.variant(), tuple(getattr(self, k) for k in self.described))
+        config = RecordingKey(mm, self._segment_key, dr.width(o), mi.variant(),
+                              tuple(getattr(self, k) for k in self.described))
         try:
             with no_collection():
                 return frozen(plugins, slots, [s.value for s in slots], mi.Point3f(o), mi.Vector3f(d),
@@ -559,7 +671,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         entry; no sampler: a frame with sampled visibility is not replayed), reading the kept values
         of ``slots`` from its inputs ``values``."""
         with provided(slots, values):
-            return mi.Spectrum(self.segment_radiance(config[0], o, d, t_a, t_b, wavelengths, active, None))
+            return mi.Spectrum(self.segment_radiance(config.values[0], o, d, t_a, t_b, wavelengths, active, None))
 
     def replays(self, mm) -> bool:
         """Whether the segments of medium ``mm`` are worth replaying (:meth:`_segment`): a replay saves

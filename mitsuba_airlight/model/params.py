@@ -198,6 +198,35 @@ def _state_of(plugin):
     return tuple(key), held
 
 
+#: plugin id -> (plugin, the names of its traversal's parameters that are not Dr.Jit variables)
+_LITERAL_NAMES = {}
+
+
+def literals(plugin) -> tuple:
+    """The parameters of ``plugin`` (and of the plugins below it, as ``mi.traverse`` lists them) that
+    are not Dr.Jit variables, with their current values: Python numbers and scalar arrays (a
+    medium's ``scale``, a camera's clip distances, a film's size). A traced kernel takes them as
+    literals, and a ``dr.freeze`` recording, which reads its inputs' variables afresh at each replay,
+    keeps them: a recording's key holds them (a medium's ``scale`` changed through
+    ``params.update()`` was replayed at its old value). Which names these are is found once per
+    plugin (the kinds of its parameters do not change)."""
+    params = traverse(plugin)
+    hit = _LITERAL_NAMES.get(id(plugin))
+    if hit is None or hit[0] is not plugin:
+        if len(_LITERAL_NAMES) >= _LIVE_LIMIT:
+            _LITERAL_NAMES.clear()
+        names = tuple(n for n in params.keys() if not dr.is_jit_v(getattr(params[n], "matrix", params[n])))
+        hit = _LITERAL_NAMES[id(plugin)] = (plugin, names)
+    return tuple((n, _literal(params[n])) for n in hit[1])
+
+
+def _literal(value):
+    """A parameter that is not a Dr.Jit variable as a hashable value."""
+    if dr.is_array_v(value):
+        return tuple(np.ravel(np.asarray(value)).tolist())
+    return value
+
+
 def keeps_across_renders() -> bool:
     """Whether a value made now may be kept for later renders: not in a symbolic scope (a variable
     made there may not be used outside it) nor in a ``dr.freeze`` recording (which may not use arrays

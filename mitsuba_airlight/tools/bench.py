@@ -435,9 +435,7 @@ def frame_times(scene, integrators: dict, rounds: int, seed: int = 0, count_laun
         frame(integ)
         first[k] = time.perf_counter() - t
     for k, integ in integrators.items():
-        # (twice: Dr.Jit's flags are part of a recording's key, so airlight's first frame under the
-        # kernel history records its segments again, and renders twice)
-        launches[k] = [kernel_launches(lambda: frame(integ)) for _ in range(2)][1] if count_launches else None
+        launches[k] = frame_launches(lambda: frame(integ), integ) if count_launches else None
     for r in range(rounds):
         for k, integ in integrators.items():
             t = time.perf_counter()
@@ -481,6 +479,24 @@ def _frozen_child(name_or_path: str, res: int, rounds: int, variant: str) -> dic
     why = [f"{k}: {f.unfrozen_because or 'renders plainly'}" for k, f in frames.items() if not f.frozen]
     return {"floor": ft["floor"]["median_s"], "airlight": ft["airlight"]["median_s"],
             "frozen": not why, "why": "; ".join(why) or None}
+
+
+def frame_launches(frame, integ) -> int:
+    """The JIT kernels one ``frame()`` of ``integ`` launches. Under the kernel history (a recording
+    that meets its host callback aborts the process) airlight does not replay whole frames: for one
+    that does (:meth:`~mitsuba_airlight.integrators.common.AnalyticBase.frame_recordings`), the
+    kernels of its frame traced with its segments traced, which is what its recording holds. Counted
+    at the second call: Dr.Jit's flags are part of a segment recording's key, so the first frame under
+    the history records its segments again, and renders twice."""
+    from mitsuba_airlight.integrators import common
+
+    whole = getattr(integ, "frame_recordings", lambda: 0)() > 0
+    saved = common.FREEZE_SEGMENTS
+    common.FREEZE_SEGMENTS = saved and not whole
+    try:
+        return [kernel_launches(frame) for _ in range(2)][1]
+    finally:
+        common.FREEZE_SEGMENTS = saved
 
 
 def kernel_launches(fn) -> int:
@@ -572,8 +588,10 @@ def run_targets(args, results: dict) -> list[dict]:
         if "airlight_noshadow" in ft:
             extra = (f"; without shadows (wrong here) "
                      f"{ft['airlight_noshadow']['median_s'] / ft['floor']['median_s']:.1f}×")
-        how = ("its medium segments replayed; first call, recording them:" if integs["airlight"].segment_recordings()
-               else "its medium segments traced; first call")
+        al = integs["airlight"]
+        how = ("replayed whole; first call, recording it:" if al.frame_recordings() else
+               "its medium segments replayed; first call, recording them:" if al.segment_recordings()
+               else "traced; first call")
         rows.append({"what": f"{name}: airlight / floor frame time", "target": f"≤ {target:g}×",
                      "measured": f"{ratio:.2f}×", "met": ratio <= target,
                      "note": (f"floor {fmt_t(ft['floor']['median_s'])} ({ft['floor']['launches']} launches), "

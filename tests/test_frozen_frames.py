@@ -6,8 +6,9 @@ and pose, sigma_t, the camera's pose and field of view, the seed) replay without
 what a trace takes as a literal records again and is right: a medium's ``scale`` and the camera's near
 clip (Python floats of the traversal), the sample count, HG g across the peak split; frames under
 Dr.Jit's kernel history, the derivative pass of a differentiated render (its primal is) and a scene
-with a light path through another medium are not replayed whole; a frame Dr.Jit cannot record is traced, and still right; a key that
-changes at every frame stops the replays; the film holds the replayed image.
+with a light path through another medium are not replayed whole; a frame Dr.Jit cannot record is
+traced, and still right; a key that changes at every frame stops the replays, sensors rendered in
+turn do not; the film holds the replayed image.
 """
 from __future__ import annotations
 
@@ -190,3 +191,31 @@ def test_the_film_holds_the_replayed_image(monkeypatch):
     img = _frame(scene, integ, seed=7, monkeypatch=monkeypatch)
     held = np.array(scene.sensors()[0].film().bitmap())[..., :3]
     assert _close(held, img[..., :3]) and _close(img, _traced(scene, monkeypatch, seed=7))
+
+
+def test_sensors_rendered_in_turn_keep_replaying(monkeypatch):
+    """Two sensors of one scene (films of different sizes) rendered in turn: each is recorded (Dr.Jit
+    records a configuration's second frame again where a literal input of its first changed), then
+    replayed, each frame equal to the traced one; recordings of keys seen before do not count toward
+    ``common.RECORDING_STREAK``."""
+    monkeypatch.setattr(common, "FREEZE_FRAMES", True)
+    fog = {"type": "homogeneous", "sigma_t": 0.3, "albedo": 0.8, "phase": {"type": "hg", "g": 0.7}}
+
+    def sensor(x, w, h):
+        return {"type": "perspective", "medium": {"type": "ref", "id": "fog"},
+                "to_world": mi.ScalarTransform4f().look_at([x, 0, 5], [0, 0, 0], [0, 1, 0]),
+                "film": {"type": "hdrfilm", "width": w, "height": h}}
+
+    scene = mi.load_dict({"type": "scene", "integrator": {"type": "airlight"}, "fog": fog,
+                          "s0": sensor(0.0, 16, 12), "s1": sensor(1.0, 20, 10),
+                          "lamp": {"type": "point", "position": [0, 0, 0], "intensity": 10.0}})
+    integ = scene.integrator()
+    for j in range(8):
+        monkeypatch.setattr(common, "FREEZE_FRAMES", True)
+        monkeypatch.setattr(common, "FREEZE_SEGMENTS", True)
+        got = np.array(mi.render(scene, sensor=j % 2, spp=1, seed=j))
+        monkeypatch.setattr(common, "FREEZE_FRAMES", False)
+        monkeypatch.setattr(common, "FREEZE_SEGMENTS", False)
+        want = np.array(mi.render(scene, integrator=mi.load_dict({"type": "airlight"}), sensor=j % 2, spp=1, seed=j))
+        assert got.shape == want.shape and _close(got, want), j
+    assert integ.frames_unfrozen_because is None and integ.frame_recordings() <= 4

@@ -346,7 +346,15 @@ class AnalyticBase(mi.SamplingIntegrator):
                     raise
                 self.frames_unfrozen_because = str(e).splitlines()[0]
                 return None
-        self._frame_streak = getattr(self, "_frame_streak", 0) + 1 if frozen.n_recordings > n else 0
+        # (only recordings of keys not seen lately count: Dr.Jit records a key's second frame again
+        # where a literal input of its first changed, so scenes or sensors rendered in turn would count)
+        seen = self.__dict__.setdefault("_frame_keys", {})
+        new = seen.pop(config, None) is None
+        seen[config] = True
+        if len(seen) > FROZEN_LIMIT:
+            del seen[next(iter(seen))]
+        recorded = frozen.n_recordings > n and new
+        self._frame_streak = getattr(self, "_frame_streak", 0) + 1 if recorded else 0
         if self._frame_streak >= RECORDING_STREAK:
             self.frames_unfrozen_because = (f"the frame recorded again in {RECORDING_STREAK} frames in a row "
                                             f"(a value the trace decides in Python changes at every frame)")

@@ -61,8 +61,10 @@ the difference to the full kernel:
 The "no ..." variants compute wrong images: they only measure what each stage costs. Also prints, for
 the full kernel, the share of the frame that is kernel execution against the host's (the Python
 tracing and the launches). The medium segments are replayed from a recording (``common.FREEZE_SEGMENTS``,
-each variant's own, made with its patches) as ``mi.render`` does; ``--traced`` traces them at every
-frame, so that the tracing shows.
+each variant's own, made with its patches) as ``mi.render`` does under Dr.Jit's kernel history,
+through which the kernels are timed (whole frames are not replayed under it: see
+``scripts/frame_replay.py``); ``--traced`` traces them at every frame, so that the tracing shows, and
+the traced frame is what a whole-frame recording holds.
 """
 from __future__ import annotations
 

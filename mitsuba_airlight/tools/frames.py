@@ -16,6 +16,10 @@ variants) are rendered by plain ``mi.render``, and so are those Dr.Jit fails to 
 call whose instances it does not find among the inputs: :attr:`FrozenFrames.unfrozen_because`);
 :attr:`FrozenFrames.frozen` says which way the last frame went.
 
+``airlight``'s own ``render`` replays its frames whole in the same way
+(``AnalyticBase._render_replayed``); inside a ``FrozenFrames`` recording it traces them, so this
+freezes any integrator with a ``prepare_frame`` (the benchmark's ``floor``) alike.
+
     >>> frames = FrozenFrames(scene)           # scene rendered by airlight
     >>> img = frames(seed=0)                   # records
     >>> params['light.intensity.value'] = ...; params.update()

@@ -8,7 +8,7 @@ clip (Python floats of the traversal), the sample count, HG g across the peak sp
 Dr.Jit's kernel history, the derivative pass of a differentiated render (its primal is) and a scene
 with a light path through another medium are not replayed whole; a frame Dr.Jit cannot record is
 traced, and still right; a key that changes at every frame stops the replays, sensors rendered in
-turn do not; the film holds the replayed image.
+turn do not; a long run records in its first frames only; the film holds the replayed image.
 """
 from __future__ import annotations
 
@@ -219,3 +219,21 @@ def test_sensors_rendered_in_turn_keep_replaying(monkeypatch):
         want = np.array(mi.render(scene, integrator=mi.load_dict({"type": "airlight"}), sensor=j % 2, spp=1, seed=j))
         assert got.shape == want.shape and _close(got, want), j
     assert integ.frames_unfrozen_because is None and integ.frame_recordings() <= 4
+
+
+def test_a_long_run_records_in_its_first_frames_only(monkeypatch):
+    """The lighthouse with a beam's intensity changed at every frame (a Dr.Jit value): Dr.Jit records
+    in the first four frames at most, then 36 frames replay; the last equals the traced frame."""
+    monkeypatch.setattr(common, "FREEZE_FRAMES", True)
+    monkeypatch.setattr(common, "FREEZE_SEGMENTS", True)
+    scene = mi.load_file(str(SCENES / "lighthouse.xml"), res_x=24, res_y=16)
+    integ = scene.integrator()
+    params = mi.traverse(scene)
+    counts = []
+    for j in range(40):
+        params["beam_a.intensity.value"] = params["beam_a.intensity.value"] * 1.01
+        params.update()
+        img = np.array(mi.render(scene, spp=1, seed=j))
+        counts.append(integ.frame_recordings())
+    assert counts[3] <= 3 and counts[-1] == counts[3] and integ.frames_unfrozen_because is None
+    assert _close(img, _traced(scene, monkeypatch, seed=39))

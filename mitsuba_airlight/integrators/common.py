@@ -184,8 +184,10 @@ class AnalyticBase(mi.SamplingIntegrator):
                     held = holding.enter_context(model.hold_host_values())
                     self._gradients = tracks_gradients(traverse(scene))
                     self._refresh_occluders()
-                    # (the scene's parameters that are not Dr.Jit variables: literals in the trace)
-                    key = (held, tuple(self._occluder_key(lm) for lm in model.lights), literals(scene))
+                    # (the model's serial: what it decided when built; the scene's parameters that
+                    # are not Dr.Jit variables: literals in the trace)
+                    key = (model.serial, held, tuple(self._occluder_key(lm) for lm in model.lights),
+                           literals(scene))
                     self._prepared = self.traces_without_host_reads(model)
                 try:
                     yield key if self._prepared else None

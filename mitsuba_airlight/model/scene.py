@@ -14,6 +14,7 @@ lighting of surfaces (``surface_direct``) is in ``integrators.common``.
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 from typing import List, Optional
@@ -618,9 +619,17 @@ def spectrum_from_channels(ch):
 # The scene model
 # ------------------------------------------------------------------------------------------------
 
+#: serial numbers of scene models (:attr:`SceneModel.serial`)
+_MODEL_SERIALS = itertools.count()
+
+
 class SceneModel:
     def __init__(self, scene, unsupported: str = "error"):
         self.scene = scene
+        #: unique for the process's lifetime (an id may be reused once a model is freed): recordings
+        #: of a frame are keyed by it, since what the model decided on construction (which lights
+        #: light which medium, the surfaces, the boundaries) is not otherwise in their keys
+        self.serial = next(_MODEL_SERIALS)
         self.unsupported = unsupported
         self.lights: List[LightModel] = []
         self.ignored: List[str] = []

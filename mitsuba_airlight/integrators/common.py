@@ -320,8 +320,8 @@ class AnalyticBase(mi.SamplingIntegrator):
         are its inputs. Not replayed: frames with host reads (the key is None), inside another
         recording (:class:`~mitsuba_airlight.tools.frames.FrozenFrames`), under Dr.Jit's kernel history
         (a recording that meets its host callback aborts the process), an undeveloped film, and
-        after :data:`RECORDING_STREAK` frames in a row that recorded. (``mi.render`` asks for an
-        unevaluated image: a replay's is evaluated.)"""
+        after a streak of recording frames (:meth:`_count_frame_recording`). (``mi.render`` asks for
+        an unevaluated image: a replay's is evaluated.)"""
         if not FREEZE_FRAMES or self.frames_unfrozen_because or not develop or \
                 dr.flag(dr.JitFlag.FreezingScope) or dr.flag(dr.JitFlag.KernelHistory):
             return None
@@ -348,20 +348,25 @@ class AnalyticBase(mi.SamplingIntegrator):
                     raise
                 self.frames_unfrozen_because = str(e).splitlines()[0]
                 return None
-        # (only recordings of keys not seen lately count: Dr.Jit records a key's second frame again
-        # where a literal input of its first changed, so scenes or sensors rendered in turn would count)
+        self._count_frame_recording(config, frozen.n_recordings > n)
+        return img
+
+    def _count_frame_recording(self, config, recorded: bool):
+        """Stops the whole-frame replays after :data:`RECORDING_STREAK` frames in a row that recorded
+        a key not seen lately (one of the last :data:`FROZEN_LIMIT`): a value the trace decides in
+        Python changing at every frame (a recording frame costs about two traced ones). Recordings of
+        keys seen before do not count: Dr.Jit records a key's second frame again where a literal input
+        of its first changed, so sensors rendered in turn would have counted."""
         seen = self.__dict__.setdefault("_frame_keys", {})
         new = seen.pop(config, None) is None
         seen[config] = True
         if len(seen) > FROZEN_LIMIT:
             del seen[next(iter(seen))]
-        recorded = frozen.n_recordings > n and new
-        self._frame_streak = getattr(self, "_frame_streak", 0) + 1 if recorded else 0
+        self._frame_streak = getattr(self, "_frame_streak", 0) + 1 if recorded and new else 0
         if self._frame_streak >= RECORDING_STREAK:
             self.frames_unfrozen_because = (f"the frame recorded again in {RECORDING_STREAK} frames in a row "
                                             f"(a value the trace decides in Python changes at every frame)")
-            frozen.clear()
-        return img
+            self._frozen_frames.clear()
 
     @staticmethod
     def _sensor_key(sensor) -> tuple:

@@ -74,6 +74,15 @@ def _hashable(value):
         return ("id", id(value))
 
 
+def _with_provided(body):
+    """``body(config, *args)`` as a recorded function of ``(slots, values, config, *args)``: inside,
+    each kept value of ``slots`` is read from its input in ``values`` (:func:`params.provided`)."""
+    def recorded(slots, values, config, *args):
+        with provided(slots, values):
+            return body(config, *args)
+    return recorded
+
+
 class AnalyticBase(mi.SamplingIntegrator):
     described = ("hide_emitters", "max_crossings", "unsupported", "shadows", "shadow_samples",
                  "shadow_refine", "shadow_exact")
@@ -330,26 +339,43 @@ class AnalyticBase(mi.SamplingIntegrator):
         with self.prepare_frame(scene) as key:
             if key is None:
                 return None
-            frozen = self.__dict__.get("_frozen_frames")
-            if frozen is None:
-                frozen = self.__dict__["_frozen_frames"] = dr.freeze(self._frame_body, limit=FROZEN_LIMIT,
-                                                                     warn_after=4 * FROZEN_LIMIT)
             spp = spp if spp else sensor.sampler().sample_count()
             config = RecordingKey(key, spp, evaluate, self._sensor_key(sensor), mi.variant(),
                                   tuple(getattr(self, k) for k in self.described))
-            with collected() as slots:
-                self.frame_inputs(self.model(scene))
-            n = frozen.n_recordings
-            try:
-                with no_collection():
-                    img = frozen(scene, sensor, dr.opaque(mi.UInt32, seed), slots, [s.value for s in slots], config)
-            except RuntimeError as e:         # (Dr.Jit could not record this frame)
-                if "record" not in str(e):
-                    raise
-                self.frames_unfrozen_because = str(e).splitlines()[0]
+            n = self.frame_recordings()
+            img, refused = self._replay("_frozen_frames", self._frame_body,
+                                        lambda: self.frame_inputs(self.model(scene)),
+                                        config, scene, sensor, dr.opaque(mi.UInt32, seed))
+            if refused:
+                self.frames_unfrozen_because = refused
                 return None
-        self._count_frame_recording(config, frozen.n_recordings > n)
+        self._count_frame_recording(config, self.frame_recordings() > n)
         return img
+
+    def _replay(self, name, body, ask, config, *args):
+        """``(result, None)`` of ``body(config, *args)`` replayed from the ``dr.freeze`` recording kept
+        as attribute ``name`` (made on first use, :data:`FROZEN_LIMIT` configurations), handed the kept
+        values that ``ask()`` asks for (:func:`params.collected`, read inside through
+        :func:`params.provided`), with Python's collector paused (:func:`params.no_collection`); or
+        ``(None, reason)`` where Dr.Jit refuses to record (it raises)."""
+        frozen = self.__dict__.get(name)
+        if frozen is None:
+            frozen = self.__dict__[name] = dr.freeze(_with_provided(body), limit=FROZEN_LIMIT,
+                                                     warn_after=4 * FROZEN_LIMIT)
+        with collected() as slots:
+            ask()
+        try:
+            with no_collection():
+                return frozen(slots, [s.value for s in slots], config, *args), None
+        except RuntimeError as e:
+            if "record" not in str(e):
+                raise
+            return None, str(e).splitlines()[0]
+
+    def _recordings(self, name) -> int:
+        """How many times the recording kept as attribute ``name`` (:meth:`_replay`) was recorded."""
+        frozen = self.__dict__.get(name)
+        return 0 if frozen is None else frozen.n_recordings
 
     def _count_frame_recording(self, config, recorded: bool):
         """Stops the whole-frame replays after :data:`RECORDING_STREAK` frames in a row that recorded
@@ -377,11 +403,9 @@ class AnalyticBase(mi.SamplingIntegrator):
         return (literals(sensor), sensor.class_name(), film.class_name(), film.rfilter().class_name(),
                 film.rfilter().radius(), sensor.sampler().class_name())
 
-    def _frame_body(self, scene, sensor, seed, slots, values, config):
-        """What :meth:`_render_replayed` records: one frame, its medium segments traced in it,
-        reading the kept values of ``slots`` from its inputs ``values``."""
-        with provided(slots, values):
-            return self._render_once(scene, sensor, seed, config.values[1], True, config.values[2])
+    def _frame_body(self, config, scene, sensor, seed):
+        """What :meth:`_render_replayed` records: one frame, its medium segments traced in it."""
+        return self._render_once(scene, sensor, seed, config.values[1], True, config.values[2])
 
     def frame_inputs(self, model):
         """Ask for the kept values (:class:`params.Slot`) a frame reads, so that its recording is
@@ -396,8 +420,7 @@ class AnalyticBase(mi.SamplingIntegrator):
 
     def frame_recordings(self) -> int:
         """How many times this integrator recorded a whole frame (:meth:`_render_replayed`)."""
-        frozen = self.__dict__.get("_frozen_frames")
-        return 0 if frozen is None else frozen.n_recordings
+        return self._recordings("_frozen_frames")
 
     def _render_once(self, scene, sensor, seed, spp, develop, evaluate):
         # Build and validate the scene model before tracing: doing it inside the first sample()
@@ -416,8 +439,7 @@ class AnalyticBase(mi.SamplingIntegrator):
 
     def segment_recordings(self) -> int:
         """How many times this integrator recorded its medium segments (:meth:`_segment`)."""
-        frozen = self.__dict__.get("_frozen_segments")
-        return 0 if frozen is None else frozen.n_recordings
+        return self._recordings("_frozen_segments")
 
     def _render_frame(self, scene):
         """The scope of one ``render`` call not prepared by the caller: :meth:`prepare_frame` (whose
@@ -654,24 +676,16 @@ class AnalyticBase(mi.SamplingIntegrator):
         cannot record (it raises) is traced plainly from then on (:attr:`unfrozen_because`)."""
         if not self._replayed(mm):
             return self.segment_radiance(mm, o, d, t_a, t_b, wavelengths, active, sampler)
-        frozen = self.__dict__.get("_frozen_segments")
-        if frozen is None:
-            frozen = self.__dict__["_frozen_segments"] = dr.freeze(self._segment_body, limit=FROZEN_LIMIT,
-                                                                   warn_after=4 * FROZEN_LIMIT)
         plugins = [mm.medium, mm.phase] + [lm.emitter for lm in mm.lights]
-        with collected() as slots:
-            self.segment_inputs(mm, wavelengths)
         config = RecordingKey(mm, self._segment_key, dr.width(o), mi.variant(),
                               tuple(getattr(self, k) for k in self.described))
-        try:
-            with no_collection():
-                return frozen(plugins, slots, [s.value for s in slots], mi.Point3f(o), mi.Vector3f(d),
-                              mi.Float(t_a), mi.Float(t_b), wavelengths, mi.Bool(active), config)
-        except RuntimeError as e:             # (Dr.Jit could not record this configuration)
-            if "record" not in str(e):
-                raise
-            self.unfrozen_because = str(e).splitlines()[0]
-            return self.segment_radiance(mm, o, d, t_a, t_b, wavelengths, active, sampler)
+        L, refused = self._replay("_frozen_segments", self._segment_body,
+                                  lambda: self.segment_inputs(mm, wavelengths), config, plugins, mi.Point3f(o),
+                                  mi.Vector3f(d), mi.Float(t_a), mi.Float(t_b), wavelengths, mi.Bool(active))
+        if not refused:
+            return L
+        self.unfrozen_because = refused
+        return self.segment_radiance(mm, o, d, t_a, t_b, wavelengths, active, sampler)
 
     def _replayed(self, mm) -> bool:
         """Whether this frame replays the segments of medium ``mm`` (:meth:`_segment`): a ``render``
@@ -681,12 +695,10 @@ class AnalyticBase(mi.SamplingIntegrator):
         return self._segment_key is not None and not dr.flag(dr.JitFlag.FreezingScope) and \
             not getattr(self, "unfrozen_because", None) and self.replays(mm)
 
-    def _segment_body(self, plugins, slots, values, o, d, t_a, t_b, wavelengths, active, config):
+    def _segment_body(self, config, plugins, o, d, t_a, t_b, wavelengths, active):
         """What :meth:`_segment` records: the segment's radiance (the medium is the key's first
-        entry; no sampler: a frame with sampled visibility is not replayed), reading the kept values
-        of ``slots`` from its inputs ``values``."""
-        with provided(slots, values):
-            return mi.Spectrum(self.segment_radiance(config.values[0], o, d, t_a, t_b, wavelengths, active, None))
+        entry; no sampler: a frame with sampled visibility is not replayed)."""
+        return mi.Spectrum(self.segment_radiance(config.values[0], o, d, t_a, t_b, wavelengths, active, None))
 
     def replays(self, mm) -> bool:
         """Whether the segments of medium ``mm`` are worth replaying (:meth:`_segment`): a replay saves

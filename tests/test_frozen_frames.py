@@ -237,3 +237,73 @@ def test_a_long_run_records_in_its_first_frames_only(monkeypatch):
         counts.append(integ.frame_recordings())
     assert counts[3] <= 3 and counts[-1] == counts[3] and integ.frames_unfrozen_because is None
     assert _close(img, _traced(scene, monkeypatch, seed=39))
+
+
+def _counting_preparations(integ, monkeypatch):
+    """A list that counts the full preparations of ``integ``'s frames (``AnalyticBase._prepare``)."""
+    calls = []
+    full = type(integ)._prepare
+
+    def counted(self, *args):
+        calls.append(1)
+        return full(self, *args)
+    monkeypatch.setattr(type(integ), "_prepare", counted)
+    return calls
+
+
+def test_an_unchanged_scene_reuses_its_preparation(monkeypatch):
+    """Frames whose scene parameters are the variables of the last frame reuse its preparation
+    (``common.REUSE_PREPARED``: no validation, no host values read again) and stay right."""
+    scene = mi.load_file(str(SCENES / "hg_halo.xml"), res_x=24, res_y=16)
+    integ = mi.load_dict({"type": "airlight"})
+    calls = _counting_preparations(integ, monkeypatch)
+    for seed in range(4):
+        got = _frame(scene, integ, seed, monkeypatch=monkeypatch)
+        assert _close(got, _traced(scene, monkeypatch, seed=seed)), seed
+    assert len(calls) == 1
+
+
+@pytest.mark.parametrize("change", ["albedo above 1", "HG g", "medium scale", "integrator degree"])
+def test_a_change_prepares_again(change, monkeypatch):
+    """A parameter set through ``params.update()`` (a new variable, or a new literal value) or an
+    integrator parameter prepares the next frame in full: an albedo above 1 is rejected by name
+    (not replayed from the last frame's validation), a new HG g or medium scale is rendered as a
+    traced frame renders it."""
+    scene = mi.load_file(str(SCENES / "hg_halo.xml"), res_x=24, res_y=16)
+    integ = mi.load_dict({"type": "airlight"})
+    for seed in range(2):
+        _frame(scene, integ, seed, monkeypatch=monkeypatch)
+    calls = _counting_preparations(integ, monkeypatch)
+    params = mi.traverse(scene)
+    if change == "albedo above 1":
+        params["fog.albedo.value.value"] = mi.Float(1.5)
+        params.update()
+        with pytest.raises(RuntimeError) as ei:
+            _frame(scene, integ, monkeypatch=monkeypatch)
+        assert "albedo" in str(ei.value.__cause__ or ei.value.__context__)
+        return
+    if change == "HG g":
+        params["fog.phase_function.g"] = 0.8
+    elif change == "medium scale":
+        params["fog.scale"] = 3.0
+    else:
+        integ.degree = 4
+    params.update()
+    got = _frame(scene, integ, monkeypatch=monkeypatch)
+    assert len(calls) == 1
+    traced = mi.load_dict({"type": "airlight", "degree": integ.degree})
+    assert _close(got, _frame(scene, traced, frozen=False, monkeypatch=monkeypatch))
+
+
+def test_a_differentiable_scene_prepares_every_frame(monkeypatch):
+    """Where a parameter is an AD variable (gradients enabled, even while ``mi.render``'s primal pass
+    suspends them), every frame prepares in full, as the passes of a differentiated render did."""
+    scene = mi.load_file(str(SCENES / "hg_halo.xml"), res_x=24, res_y=16)
+    integ = mi.load_dict({"type": "airlight"})
+    params = mi.traverse(scene)
+    dr.enable_grad(params["fog.albedo.value.value"])
+    params.update()
+    calls = _counting_preparations(integ, monkeypatch)
+    for seed in range(3):
+        _frame(scene, integ, seed, monkeypatch=monkeypatch)
+    assert len(calls) == 3

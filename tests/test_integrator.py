@@ -357,3 +357,30 @@ def test_scene_without_shapes_folds_the_bounded_ends(name, monkeypatch):
     assert np.all(np.isfinite(folded)) and folded.max() > 0
     assert np.abs(folded - traced).max() <= 2e-6 * traced.max()
     assert ops_folded < 0.8 * ops_traced, (ops_folded, ops_traced)
+
+
+def test_parameter_state_keys_every_component():
+    """``params.state`` tells a colour whose second component alone changed from the old one (it
+    keyed a colour by the first component of the array's ``matrix``), a film's new size (a scalar
+    array of the traversal, whose index is 0 whatever its value) from the old one, and an AD variable
+    from a plain one under ``dr.suspend_grad``."""
+    from mitsuba_airlight.model import params as model_params
+    scene = load("hg_0.7", {"type": "airlight"})
+    params = mi.traverse(scene)
+    before = model_params.state([scene], fresh=True)
+    colour = next(k for k in params.keys() if dr.is_jit_v(params[k]) and dr.size_v(params[k]) == 3
+                  and dr.width(params[k]) == 1)
+    value = type(params[colour])(params[colour])
+    value[1] = 0.5
+    params[colour] = value
+    params.update()
+    assert model_params.state([scene], fresh=True)[0] != before[0]
+    before = model_params.state([scene], fresh=True)
+    size = scene.sensors()[0].film().size()
+    params["sensor.film.size"] = mi.ScalarVector2u(size[0] + 8, size[1])
+    params.update()
+    assert model_params.state([scene], fresh=True)[0] != before[0]
+    assert not model_params.differentiable(before)
+    dr.enable_grad(params[colour])
+    with dr.suspend_grad():
+        assert model_params.differentiable(model_params.state([scene], fresh=True))

@@ -20,7 +20,7 @@ from mitsuba_airlight.model.lanes import loop_sum
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
                                           _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
 from mitsuba_airlight.model.params import (Kept, collected, kept_unchanged, literals, no_collection, one_render,
-                                           provided, slot, traverse)
+                                           differentiable, provided, slot, state, traverse)
 
 #: a scene without shapes passes its segments' end t = inf as a literal (see ``sample``), so that the
 #: trace folds what only bounded segments need (``scripts/kernel_profile.py``, variant ``ends traced``)
@@ -35,6 +35,14 @@ FREEZE_FRAMES = True
 #: recordings kept per integrator (the least recently used dropped beyond): a configuration is the
 #: frame key of :meth:`AnalyticBase.prepare_frame`, the medium and the ray count
 FROZEN_LIMIT = 16
+#: ``prepare_frame`` reuses the last frame's key and held host values where the scene's parameters
+#: are the variables they were (``params.state``: their indices, gradient flags and literal values),
+#: the scene model and the integrator's parameters too (:meth:`AnalyticBase._unchanged_since_prepared`)
+REUSE_PREPARED = True
+#: integrator id -> its last preparation's record (:meth:`AnalyticBase._prepare`): kept apart from the
+#: integrator, whose attributes a ``dr.freeze`` of a frame may traverse (a record's arrays would join
+#: its inputs); a reused id finds a record of another model serial, never matched
+_PREPARED = {}
 #: frames in a row that record their segments anew after which an integrator traces them from then
 #: on (a parameter that keys the recording, e.g. HG g or a spot's angles, animated frame by frame)
 RECORDING_STREAK = 3
@@ -185,24 +193,60 @@ class AnalyticBase(mi.SamplingIntegrator):
         @contextlib.contextmanager
         def frame():
             model = self.model(scene)
+            last, now = self._unchanged_since_prepared(scene, model)
             with contextlib.ExitStack() as holding:
-                # each plugin traversed once while the host values are read (the street's 16 spots
-                # were traversed 4 times a frame); the scope ends before the frame is traced, so
-                # nothing made in it is kept, while the held values stay held until the frame ends
-                with one_render():
-                    held = holding.enter_context(model.hold_host_values())
-                    self._gradients = tracks_gradients(traverse(scene))
-                    self._refresh_occluders()
-                    # (the model's serial: what it decided when built; the scene's parameters that
-                    # are not Dr.Jit variables: literals in the trace)
-                    key = (model.serial, held, tuple(self._occluder_key(lm) for lm in model.lights),
-                           literals(scene))
-                    self._prepared = self.traces_without_host_reads(model)
+                if last is not None:
+                    holding.enter_context(model.hold_host_values(last["held"]))
+                    key, self._prepared = last["key"], last["prepared"]
+                else:
+                    key = self._prepare(scene, model, holding, now)
                 try:
                     yield key if self._prepared else None
                 finally:
                     self._prepared = False
         return frame()
+
+    def _prepare(self, scene, model, holding, now):
+        """:meth:`prepare_frame`'s work: the host values held (until ``holding`` ends), the occluders
+        refreshed, the key made; kept with the scene's parameter state ``now`` for the next frame."""
+        # each plugin traversed once while the host values are read (the street's 16 spots were
+        # traversed 4 times a frame); the scope ends before the frame is traced, so nothing made in it
+        # is kept, while the held values stay held until the frame ends
+        with one_render():
+            held = holding.enter_context(model.hold_host_values())
+            self._gradients = tracks_gradients(traverse(scene))
+            self._refresh_occluders()
+            # (the model's serial: what it decided when built; the scene's parameters that are not
+            # Dr.Jit variables: literals in the trace)
+            key = (model.serial, held, tuple(self._occluder_key(lm) for lm in model.lights), literals(scene))
+            self._prepared = self.traces_without_host_reads(model)
+        if len(_PREPARED) >= FROZEN_LIMIT * 4:
+            _PREPARED.clear()
+        _PREPARED[id(self)] = None if now is None else dict(
+            serial=model.serial, state=now, described=self._described(), key=key,
+            held=model.held_host_values(), prepared=self._prepared)
+        return key
+
+    def _unchanged_since_prepared(self, scene, model):
+        """(the last :meth:`_prepare`'s record or None, the scene's parameter state now): the record
+        where the scene's model (its serial: a model is built per scene), the scene's parameters
+        (``params.state``: the same variables, gradient flags and literal values; a value set
+        through ``params.update()`` is a new variable) and this integrator's parameters are what
+        they were when it was made, so its key and held host values hold; the record keeps the
+        state's arrays, whose indices are then not reused. Not where a parameter is an AD variable,
+        also while ``mi.render``'s primal pass suspends its gradients: a differentiated render's
+        passes prepare in full, as they did (its derivative pass kept the primal's values and traced
+        other kernels than the next pass:
+        ``tests/test_integrator.py::test_derivative_pass_after_a_change_of_parameters_*``)."""
+        now = state([scene], fresh=True) if REUSE_PREPARED else None
+        last = _PREPARED.get(id(self))
+        if now is None or last is None or last["serial"] != model.serial or last["state"][0] != now[0] \
+                or last["described"] != self._described() or differentiable(now):
+            return None, now
+        return last, now
+
+    def _described(self) -> tuple:
+        return tuple(getattr(self, k) for k in self.described)
 
     def _occluder_key(self, lm):
         """What the traced frame takes of light ``lm``'s occluders: their kinds and geometry (literals
@@ -340,8 +384,7 @@ class AnalyticBase(mi.SamplingIntegrator):
             if key is None:
                 return None
             spp = spp if spp else sensor.sampler().sample_count()
-            config = RecordingKey(key, spp, evaluate, self._sensor_key(sensor), mi.variant(),
-                                  tuple(getattr(self, k) for k in self.described))
+            config = RecordingKey(key, spp, evaluate, self._sensor_key(sensor), mi.variant(), self._described())
             n = self.frame_recordings()
             img, refused = self._replay("_frozen_frames", self._frame_body,
                                         lambda: self.frame_inputs(self.model(scene)),

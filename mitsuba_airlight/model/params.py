@@ -164,15 +164,18 @@ class Kept:
         return hit[2]
 
 
-def state(plugins):
+def state(plugins, fresh: bool = False):
     """What the parameters of ``plugins`` are, as a hashable key, and the arrays it names: each Dr.Jit
-    array's variables (their indices, and whether each is differentiated here: ``dr.grad_enabled``
-    sees ``dr.suspend_grad``) and any other value as it is. Equal keys, equal parameters (the arrays
+    array's variables (their indices, whether each is differentiated here: ``dr.grad_enabled``
+    sees ``dr.suspend_grad``, and whether it is an AD variable at all) and any other value as it is
+    (a scalar array by its values). Equal keys, equal parameters (the arrays
     are held with the key: their indices are not reused, and a held variable is not written in place:
     :data:`_READ`). None where a plugin's traversal holds a parameter by value (a Python plugin's).
     Each plugin's part once per render (:func:`per_render`: a light's is asked for by its parameters
-    and by the occluders' refresh)."""
-    parts = [per_render(plugin, ("state",), lambda plugin=plugin: _state_of(plugin)) for plugin in plugins]
+    and by the occluders' refresh; ``fresh``: read now, whatever the render, e.g. a derivative pass
+    inside a primal pass's scope, where gradients are tracked)."""
+    parts = [_state_of(plugin) if fresh else
+             per_render(plugin, ("state",), lambda plugin=plugin: _state_of(plugin)) for plugin in plugins]
     if any(part is None for part in parts):
         return None
     return tuple(key for key, _ in parts), [x for _, held in parts for x in held]
@@ -186,16 +189,36 @@ def _state_of(plugin):
     key, held = [], []
     for name, (handle, kind, node, _) in params.properties.items():
         value = params.get_property(handle, kind, node)
-        value = getattr(value, "matrix", value)         # (a transform: its matrix)
-        if not dr.is_array_v(value):
-            key.append((name, value))
+        value = _matrix_of(value)
+        if not dr.is_jit_v(value):
+            # (a scalar array, e.g. a film's size, by its values: its index is 0)
+            key.append((name, _literal(value)))
             continue
-        # (held as arrays of their own: the value read may be the plugin's member itself, which
-        # params.update() reassigns, and holding it would not keep these variables alive)
-        comps = [type(c)(c) for c in _components(value)]
-        held += comps
-        key.append((name,) + tuple((c.index, dr.grad_enabled(c)) for c in comps))
+        # (its variables' JIT and AD indices, read by Dr.Jit at once; held as an array of its own: the
+        # value read may be the plugin's member itself, which params.update() reassigns, and holding
+        # it would not keep these variables alive)
+        key.append((name, _Variables(dr.detail.collect_indices(value)), dr.grad_enabled(value)))
+        held.append(type(value)(value))
     return tuple(key), held
+
+
+def _matrix_of(value):
+    """A transform's matrix (``mi.Transform4f`` is not a Dr.Jit array), anything else as it is. (Dr.Jit
+    arrays have a ``matrix`` too, a new array: a colour's was keyed by its first component alone, its
+    AD variables not seen.)"""
+    return value if dr.is_array_v(value) else getattr(value, "matrix", value)
+
+
+class _Variables(tuple):
+    """A Dr.Jit parameter's variables in a :func:`state` key: per component its index, the AD
+    variable's in the upper 32 bits (``dr.detail.collect_indices``)."""
+    __slots__ = ()
+
+
+def differentiable(st) -> bool:
+    """Whether a :func:`state` names an AD variable (gradients enabled on it, suspended or not)."""
+    return any(isinstance(entry[1], _Variables) and any(i >> 32 for i in entry[1])
+               for part in st[0] for entry in part)
 
 
 #: plugin id -> (plugin, the names of its traversal's parameters that are not Dr.Jit variables)
@@ -215,13 +238,15 @@ def literals(plugin) -> tuple:
     if hit is None or hit[0] is not plugin:
         if len(_LITERAL_NAMES) >= _LIVE_LIMIT:
             _LITERAL_NAMES.clear()
-        names = tuple(n for n in params.keys() if not dr.is_jit_v(getattr(params[n], "matrix", params[n])))
+        names = tuple(n for n in params.keys() if not dr.is_jit_v(_matrix_of(params[n])))
         hit = _LITERAL_NAMES[id(plugin)] = (plugin, names)
     return tuple((n, _literal(params[n])) for n in hit[1])
 
 
 def _literal(value):
     """A parameter that is not a Dr.Jit variable as a hashable value."""
+    if dr.is_array_v(value) and dr.depth_v(value) == 1:
+        return tuple(value)
     if dr.is_array_v(value):
         return tuple(np.ravel(np.asarray(value)).tolist())
     return value

@@ -772,10 +772,12 @@ class SceneModel:
             cache[exact] = Occluders.of(self.scene, exact)
         return cache[exact]
 
-    def hold_host_values(self):
+    def hold_host_values(self, held: Optional[dict] = None):
         """A context in which every host read of the model (:func:`_host_value`) returns the value read
         on entry, after validating every medium and light: a frame traced inside reads nothing back
-        (what ``dr.freeze`` requires). Yields the held values' key (hashable)."""
+        (what ``dr.freeze`` requires). Yields the held values' key (hashable). ``held``: values an
+        earlier hold read (:meth:`held_host_values`) of parameters known unchanged since, held again
+        without reading or validating."""
         import contextlib
 
         @contextlib.contextmanager
@@ -783,6 +785,13 @@ class SceneModel:
             global _HELD
             if _HELD is not None:       # (nested: a derivative pass of a prepared frame) held already
                 yield tuple(sorted((k, repr(v)) for k, v in _HELD.items()))
+                return
+            if held is not None:
+                try:
+                    _HELD = dict(held)
+                    yield tuple(sorted((k, repr(v)) for k, v in _HELD.items()))
+                finally:
+                    _HELD = None
                 return
             try:
                 # each plugin traversed once for all of these (a medium was traversed 3 times and
@@ -800,6 +809,11 @@ class SceneModel:
             finally:
                 _HELD = None
         return hold()
+
+    @staticmethod
+    def held_host_values() -> dict:
+        """The values held now (inside :meth:`hold_host_values`), to be held again."""
+        return dict(_HELD or {})
 
     def host_cones(self) -> list:
         """:meth:`LightModel.host_cone` of every light (:func:`host_cones`)."""

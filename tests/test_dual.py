@@ -122,7 +122,10 @@ def test_open_fog_branches_match_the_select_path(g, monkeypatch):
     """The primal kernel's symbolic ifs on bounded segments (``dual._branches``: the cancellation test
     and rule, a bounded segment's t_b terms) give what every lane computing both sides and selecting
     gives (the derivative passes' path), to float32 rounding: a mix of bounded, unbounded, short and
-    zero-length segments, ahead of and behind the light, point light and spot."""
+    zero-length segments, ahead of and behind the light, point light and spot. (Both with the near
+    half's pieces as the ladder makes them: one piece for the whole half, ``dual.ONE_PIECE_EXTRA``, is a
+    primal pass's choice of rule, checked against the reference by ``test_one_piece_near_half_*``.)"""
+    monkeypatch.setattr(dual, "ONE_PIECE_EXTRA", ())
     o, d, p, tb = hard_rays.uniform_rays(96, seed=11)
     tb = np.array(tb, dtype=float)
     tb[::3] = np.inf
@@ -175,6 +178,70 @@ def test_peak_ladder_graded_from_the_segment_end(g, sigma_t):
     err = np.abs(got - ref) / ref
     assert np.all(np.isfinite(got)) and np.all(got > 0)
     assert err.max() <= (2e-4 if abs(g) <= 0.9 else 1e-3), (err.max(), np.argmax(err))
+
+
+def _errors_against_reference(g, n, seed, merge, monkeypatch):
+    o, d, p, tb, st = hard_rays.near_light_rays(n, seed)
+    ref = np.array([reference.inscatter(o[i], d[i], 0.0, tb[i], p, 1.0, st[i], 0.8 * f32(st[i]), phase=g)
+                    for i in range(n)])
+    with monkeypatch.context() as m:
+        if not merge:
+            m.setattr(dual, "ONE_PIECE_EXTRA", ())
+        got = dual.evaluate_numpy(o, d, 0.0, tb, p, st, 0.8 * st, 1.0, g=g)
+    assert np.all(np.isfinite(got)) and np.all(got > 0)
+    return np.abs(got - ref) / ref
+
+
+@pytest.mark.parametrize("g", [0.75, 0.9, 0.99])
+def test_one_piece_near_half_as_accurate_as_the_ladder(g, monkeypatch):
+    """Primal passes integrate a near half that :func:`dual.merge_ratio` allows as one piece of degree
+    K or K + 3 (``dual.ONE_PIECE_EXTRA``): against the float64 quadrature on 300 rays near and far from
+    the light (σ_t 0.02 … 3, finite and infinite), the largest error and the 99th percentile are those
+    of the ladder's pieces at K to float32 rounding, and the bounds of the accuracy table hold."""
+    merged = _errors_against_reference(g, 300, 11, True, monkeypatch)
+    ladder = _errors_against_reference(g, 300, 11, False, monkeypatch)
+    assert np.mean(merged != ladder) > 0.1           # (one piece is taken on these rays)
+    assert merged.max() <= ladder.max() * 1.05 + 1e-6, (merged.max(), ladder.max())
+    assert np.quantile(merged, 0.99) <= np.quantile(ladder, 0.99) * 1.05 + 1e-6
+    assert merged.max() <= (2e-4 if g <= 0.9 else 1e-3)
+
+
+@pytest.mark.parametrize("g", [0.9, 0.99])
+def test_one_piece_near_half_fails_where_the_ratio_is_not_kept(g, monkeypatch):
+    """The check above can fail: one piece whatever its ratio (a merge ratio of 1e9) puts the largest
+    error of these rays far beyond the ladder's."""
+    monkeypatch.setattr(dual, "merge_ratio", lambda K, K_merged: 1e9)
+    merged = _errors_against_reference(g, 300, 11, True, monkeypatch)
+    ladder = _errors_against_reference(g, 300, 11, False, monkeypatch)
+    assert merged.max() > 1.5 * ladder.max()
+
+
+@pytest.mark.parametrize("K", [2, 4, 6, 8])
+def test_merge_ratio_keeps_a_rungs_error(K):
+    """:func:`dual.merge_ratio` on the HG lobe's shape (eps^2 + v^2)^(-3/2) (eps = 0.0526: g = 0.9; at
+    x = H delta -> 0 the product rule is the Gauss rule): the largest relative error of the
+    (K+4)- and (K+7)-point Gauss rules over pieces [lo, q lo], q = merge_ratio, lo from eps/2 to
+    200 eps, is at most that of the (K+1)-point rule over the rungs [lo, 4 lo]; at 1.5 q it is not
+    (float64)."""
+    eps = 0.0526
+    R = lambda v: (eps * eps + v * v) ** -1.5                     # noqa: E731
+    T, W = np.polynomial.legendre.leggauss(400)
+
+    def worst(q, k):
+        tau, wts = np.polynomial.legendre.leggauss(k + 1)
+        out = 0.0
+        for lo in eps * np.geomspace(0.5, 200.0, 120):
+            c, h = 0.5 * (q + 1.0) * lo, 0.5 * (q - 1.0) * lo
+            exact = np.sum(W * R(c + h * T))
+            out = max(out, abs(np.sum(wts * R(c + h * tau)) - exact) / exact)
+        return out
+
+    rung = worst(4.0, K)
+    for extra in (3, 6):
+        q = dual.merge_ratio(K, K + extra)
+        assert q > 4.0
+        assert worst(q, K + extra) <= rung, (extra, q)
+        assert worst(1.5 * q, K + extra) > rung, (extra, q)
 
 
 def test_tinted_grey_shape_integrates_one_channel():

@@ -157,6 +157,17 @@ LINE_TOL = 1e-5
 LARGE = 1e30
 #: Gauss points of the short/aligned fallback rule
 FALLBACK_NODES = 6
+#: primal passes integrate the near half of a forward HG ladder (rungs only, no kinks) as one piece
+#: where the whole half keeps a rung's rate at a degree of K + ``ONE_PIECE_EXTRA`` or less
+#: (:func:`merge_ratio`): a half that starts beyond the peak is mostly a rung and a sliver up to
+#: v = 1, and in one piece it needs no loop over pieces and no edges picked per iteration (hg_halo
+#: at 512^2: 2.7 % and 1.4 % less frame time with (3,) and (3, 6), paired medians of 50 interleaved
+#: frames replayed whole, ``scripts/frame_replay.py``-style; in the loop instead, as a merge of its
+#: last two pieces, 1 %). ``()``: always the ladder
+ONE_PIECE_EXTRA = (3,)
+#: ... for K >= 2 and a one-piece degree up to 16, where :func:`merge_ratio` and the product rule's
+#: weights are measured (K = 2 ... 10; weights to K = 16, :mod:`~mitsuba_airlight.core.angular`)
+ONE_PIECE_MAX_DEGREE = 16
 #: "no kink here" in v (v > 0 on both halves): clipped to a piece's low end, it adds a zero-width piece
 NO_KINK_V = -1.0
 #: "no kink here" in w (w in [-1, 0)): likewise below every far piece
@@ -615,6 +626,8 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
     bps_near, bps_far = _sort(kinks_v + peak_near), _sort(kinks_v + peak_far)
     ih = 1.0 / geo.h
     K = plan.degree
+    # (the ladder's rungs alone split the near half, and f G has no other singularity: merge_ratio)
+    one = bool(plan.ladder) and plan.forward and not kinks_v and spec.transmit is None
     # pieces between breakpoints may be empty: skipped under symbolic ifs in primal passes (f's
     # values stand for every parameter f reads)
     skip = _branches(geo.h, medium.sigma_t, medium.sigma_s, ln.r0, ln.r1, ln.s0, ln.s1, ln.R_b)
@@ -623,7 +636,7 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
         H = st * geo.h
         e = _endpoint_terms(geo, hv, st, ih, plan.reduced)
         near = _residual_v(geo, st, H, f, K, hv.v_a, hv.v_n, bps_near,
-                           lambda v, c: ln.r0[c] + ln.r1[c] * v, nc, ih, skip, hold=not skip)
+                           lambda v, c: ln.r0[c] + ln.r1[c] * v, nc, ih, skip, hold=not skip, one=one)
         far_v = _maybe_empty(lambda lo, hi: _residual_v(geo, st, H, f, K, lo, hi, bps_far,
                                                         lambda v, c: ln.s0[c] - ln.s1[c] / v, nc, ih, skip),
                              hv.v_f, ln.v_top, nc, skip and w_only is not None)
@@ -682,17 +695,68 @@ def _near_ends(geo, hv: _Halves, f: Angular, st, ih, ln: _Lines):
 # Residual integration
 # --------------------------------------------------------------------------------------------
 
-def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.0, skip=False, hold=False):
+def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.0, skip=False, hold=False,
+                one=False):
     """Sum over the pieces of [v_lo, v_hi] (split at bps) of int e^{-Hv}(f-l)/(1+v^2) dv,
     times e^{-sigma_t t_h} (carried by T at each piece's low end), times ``ih`` (applied before T).
     ``skip``: the pieces in a symbolic loop, each under a symbolic ``if`` on being non-empty
     (:func:`_sum_pieces`). ``hold``: the edges without derivatives (the near half in derivative
-    passes, whose ends' terms :func:`_near_ends` adds)."""
+    passes, whose ends' terms :func:`_near_ends` adds). ``one``: the breakpoints are an HG ladder's
+    rungs alone; in primal passes, lanes whose whole [v_lo, v_hi] :func:`merge_ratio` allows take it
+    as one piece (:data:`ONE_PIECE_EXTRA`), the others the pieces."""
     edges = [v_lo] + [dr.clip(b, v_lo, v_hi) for b in bps] + [v_hi]
     if hold:
         edges = [dr.detach(e) for e in edges]
-    return _sum_pieces(lambda lo, hi, last: _piece_v(geo, sigma_t, H, angular_fn, K, lo, hi, line, nc, ih),
-                       edges, nc, skip)
+
+    def rule(KK, lo, hi):
+        return _piece_v(geo, sigma_t, H, angular_fn, KK, lo, hi, line, nc, ih)
+
+    def pieces(lo, hi):
+        return _sum_pieces(lambda a, b, last: rule(K, a, b), edges, nc, skip)
+
+    degrees = (K,) + tuple(K + e for e in ONE_PIECE_EXTRA if K >= 2 and K + e <= ONE_PIECE_MAX_DEGREE)
+    if not (one and skip and LOOP_PIECES and len(degrees) > 1 and len(edges) > 2):
+        return pieces(v_lo, v_hi)
+    level = _one_piece_level(v_lo, v_hi, degrees)
+    return dr.if_stmt((v_lo, v_hi), level > 0, lambda lo, hi: _by_degree(level - 1, degrees, rule, lo, hi),
+                      pieces)
+
+
+def merge_ratio(K: int, K_merged: int) -> float:
+    r"""The largest ratio q = hi/lo of a piece [lo, hi] (lo > 0) whose product rule at degree
+    ``K_merged`` converges at least as fast as a full ladder rung's (ratio :data:`PEAK_RATIO`) at
+    degree K. The residual's singularities are the lobe's poles at :math:`\pm i\epsilon` and those of
+    :math:`1/(1+v^2)` at :math:`\pm i` (the exponential weight is entire and integrated exactly). A pole
+    at 0 lies on a smaller Bernstein ellipse of [lo, q lo] than either (the ellipse's parameter grows
+    with the sum of the distances to its foci lo and q lo): :math:`\rho(q) = (\sqrt q + 1)/(\sqrt q -
+    1)`, and :math:`\rho(q)^{K_m} \ge \rho(4)^{K + 1}`, the merged piece credited with one node less
+    than it has for the prefactor of its error: on the lobe's shape :math:`(\epsilon^2 + v^2)^{-3/2}`
+    the largest error over pieces starting at eps/2 … 200 eps is at most a rung's for K = 2 … 10
+    (K = 6: q = 6.16 at K + 3, 10.4 at K + 6; the rate alone allowed 7.44 and 12.1, where the limit
+    measured is 7.0 and 11.2: ``tests/test_dual.py::test_merge_ratio_keeps_a_rungs_error``)."""
+    root = math.sqrt(PEAK_RATIO)
+    rho = ((root + 1.0) / (root - 1.0)) ** ((K + 1) / K_merged)
+    return ((rho + 1.0) / (rho - 1.0)) ** 2
+
+
+def _one_piece_level(v_lo, v_hi, degrees):
+    """Per lane, 1 + the index into ``degrees`` of the least degree that takes [v_lo, v_hi] as one
+    piece (a full rung's ratio at ``degrees[0]``, :func:`merge_ratio` beyond), 0 where none does."""
+    U = dr.uint32_array_t(type(v_lo))
+    q = v_hi / dr.maximum(v_lo, V_MIN)
+    level = U(0)
+    for i in range(len(degrees), 0, -1):
+        limit = PEAK_RATIO if i == 1 else merge_ratio(degrees[0], degrees[i - 1])
+        level = dr.select(q <= limit, U(i), level)
+    return level
+
+
+def _by_degree(level, degrees, rule, lo, hi):
+    """``rule(K, lo, hi)`` at K = ``degrees[level]``, under symbolic ifs."""
+    if len(degrees) == 1:
+        return rule(degrees[0], lo, hi)
+    return dr.if_stmt((lo, hi), level == 0, lambda lo, hi: rule(degrees[0], lo, hi),
+                      lambda lo, hi: _by_degree(level - 1, degrees[1:], rule, lo, hi))
 
 
 #: primal passes integrate a half's residual pieces in one symbolic loop (:func:`_sum_pieces`)

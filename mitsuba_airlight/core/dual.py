@@ -159,11 +159,12 @@ LARGE = 1e30
 FALLBACK_NODES = 6
 #: primal passes integrate the near half of a forward HG ladder (rungs only, no kinks) as one piece
 #: where the whole half keeps a rung's rate at a degree of K + ``ONE_PIECE_EXTRA`` or less
-#: (:func:`merge_ratio`): a half that starts beyond the peak is mostly a rung and a sliver up to
-#: v = 1, and in one piece it needs no loop over pieces and no edges picked per iteration (hg_halo
-#: at 512^2: 2.7 % and 1.4 % less frame time with (3,) and (3, 6), paired medians of 50 interleaved
-#: frames replayed whole, ``scripts/frame_replay.py``-style; in the loop instead, as a merge of its
-#: last two pieces, 1 %). ``()``: always the ladder
+#: (:func:`merge_ratio`), else as two pieces of one ratio at K where it spans two rungs at most: a
+#: half that starts beyond the peak is mostly a rung and a sliver up to v = 1, and so it needs no
+#: loop over pieces and no edges picked per iteration. hg_halo at 512^2, paired medians of 40-60
+#: interleaved frames replayed whole against the ladder: 3.7 % and 3.0 % less frame time with one
+#: piece at (3,), 1.4 % with (3, 6), 0.8 % more with the two pieces; as a merge of the ladder's last
+#: two pieces inside its loop, 1 %. ``()``: always the ladder
 ONE_PIECE_EXTRA = (3,)
 #: ... for K >= 2 and a one-piece degree up to 16, where :func:`merge_ratio` and the product rule's
 #: weights are measured (K = 2 ... 10; weights to K = 16, :mod:`~mitsuba_airlight.core.angular`)
@@ -703,7 +704,8 @@ def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.
     (:func:`_sum_pieces`). ``hold``: the edges without derivatives (the near half in derivative
     passes, whose ends' terms :func:`_near_ends` adds). ``one``: the breakpoints are an HG ladder's
     rungs alone; in primal passes, lanes whose whole [v_lo, v_hi] :func:`merge_ratio` allows take it
-    as one piece (:data:`ONE_PIECE_EXTRA`), the others the pieces."""
+    as one piece, those it spans two rungs at most as two (:data:`ONE_PIECE_EXTRA`), the others the
+    ladder's pieces."""
     edges = [v_lo] + [dr.clip(b, v_lo, v_hi) for b in bps] + [v_hi]
     if hold:
         edges = [dr.detach(e) for e in edges]
@@ -718,8 +720,17 @@ def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.
     if not (one and skip and LOOP_PIECES and len(degrees) > 1 and len(edges) > 2):
         return pieces(v_lo, v_hi)
     level = _one_piece_level(v_lo, v_hi, degrees)
+    two = v_hi <= (PEAK_RATIO * PEAK_RATIO) * v_lo
     return dr.if_stmt((v_lo, v_hi), level > 0, lambda lo, hi: _by_degree(level - 1, degrees, rule, lo, hi),
-                      pieces)
+                      lambda lo, hi: dr.if_stmt((lo, hi), two, lambda lo, hi: _two_pieces(rule, K, lo, hi),
+                                                pieces))
+
+
+def _two_pieces(rule, K, lo, hi):
+    """``rule`` at K on [lo, m] and [m, hi], m = sqrt(lo hi): two pieces of one ratio, each at most a
+    rung's where hi / lo <= PEAK_RATIO^2 (:func:`_residual_v`)."""
+    mid = dr.sqrt(lo * hi)
+    return [a + b for a, b in zip(rule(K, lo, mid), rule(K, mid, hi))]
 
 
 def merge_ratio(K: int, K_merged: int) -> float:

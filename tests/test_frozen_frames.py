@@ -307,3 +307,19 @@ def test_a_differentiable_scene_prepares_every_frame(monkeypatch):
     for seed in range(3):
         _frame(scene, integ, seed, monkeypatch=monkeypatch)
     assert len(calls) == 3
+
+
+def test_a_preparation_record_is_dropped_with_its_integrator(monkeypatch):
+    """The record of an integrator's last preparation (``common._PREPARED``: it holds the scene's
+    parameter arrays) goes when the integrator does. (Two frames: after the first, which records, the
+    integrator is still referenced until the next render.)"""
+    import gc
+    scene = mi.load_file(str(SCENES / "hg_halo.xml"), res_x=24, res_y=16)
+    integ = mi.load_dict({"type": "airlight"})
+    for seed in range(2):
+        _frame(scene, integ, seed, monkeypatch=monkeypatch)
+    key = id(integ)
+    assert common._PREPARED.get(key) is not None
+    del integ
+    gc.collect()
+    assert key not in common._PREPARED

@@ -10,6 +10,7 @@ camera-side transmittance, asks the subclass for each segment's radiance
 from __future__ import annotations
 
 import contextlib
+import weakref
 
 import drjit as dr
 import mitsuba as mi
@@ -39,9 +40,9 @@ FROZEN_LIMIT = 16
 #: are the variables they were (``params.state``: their indices, gradient flags and literal values),
 #: the scene model and the integrator's parameters too (:meth:`AnalyticBase._unchanged_since_prepared`)
 REUSE_PREPARED = True
-#: integrator id -> its last preparation's record (:meth:`AnalyticBase._prepare`): kept apart from the
-#: integrator, whose attributes a ``dr.freeze`` of a frame may traverse (a record's arrays would join
-#: its inputs); a reused id finds a record of another model serial, never matched
+#: integrator id -> its last preparation's record (:meth:`AnalyticBase._prepare`), dropped when the
+#: integrator is: kept apart from it, whose attributes a ``dr.freeze`` of a frame may traverse (a
+#: record's arrays would join its inputs)
 _PREPARED = {}
 #: frames in a row that record their segments anew after which an integrator traces them from then
 #: on (a parameter that keys the recording, e.g. HG g or a spot's angles, animated frame by frame)
@@ -222,6 +223,9 @@ class AnalyticBase(mi.SamplingIntegrator):
             self._prepared = self.traces_without_host_reads(model)
         if len(_PREPARED) >= FROZEN_LIMIT * 4:
             _PREPARED.clear()
+        if id(self) not in _PREPARED:
+            # (the record holds the scene's parameter arrays: dropped with its integrator)
+            weakref.finalize(self, _PREPARED.pop, id(self), None)
         _PREPARED[id(self)] = None if now is None else dict(
             serial=model.serial, state=now, described=self._described(), key=key,
             held=model.held_host_values(), prepared=self._prepared)

@@ -221,8 +221,6 @@ class AnalyticBase(mi.SamplingIntegrator):
             # Dr.Jit variables: literals in the trace)
             key = (model.serial, held, tuple(self._occluder_key(lm) for lm in model.lights), literals(scene))
             self._prepared = self.traces_without_host_reads(model)
-        if len(_PREPARED) >= FROZEN_LIMIT * 4:
-            _PREPARED.clear()
         if id(self) not in _PREPARED:
             # (the record holds the scene's parameter arrays: dropped with its integrator)
             weakref.finalize(self, _PREPARED.pop, id(self), None)

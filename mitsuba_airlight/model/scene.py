@@ -59,6 +59,11 @@ def _values(x) -> np.ndarray:
 _HELD = None
 
 
+def _held_key() -> tuple:
+    """The values held now (:data:`_HELD`) as a hashable key."""
+    return tuple(sorted((k, repr(v)) for k, v in _HELD.items()))
+
+
 def _host_value(fn):
     """A model method that reads a parameter back to the host: while a frame holds the host values
     (:meth:`SceneModel.hold_host_values`) it returns the value read when the hold began. A frozen
@@ -784,28 +789,24 @@ class SceneModel:
         def hold():
             global _HELD
             if _HELD is not None:       # (nested: a derivative pass of a prepared frame) held already
-                yield tuple(sorted((k, repr(v)) for k, v in _HELD.items()))
-                return
-            if held is not None:
-                try:
-                    _HELD = dict(held)
-                    yield tuple(sorted((k, repr(v)) for k, v in _HELD.items()))
-                finally:
-                    _HELD = None
+                yield _held_key()
                 return
             try:
-                # each plugin traversed once for all of these (a medium was traversed 3 times and
-                # its phase function 3 times a frame); the scope ends before the frame is traced
-                with one_render():
-                    for obj in self.media + self.lights:
-                        obj.validate()
-                    _HELD = {}
-                    for mm in self.media:
-                        mm.grey(), mm.grey_valued(), mm.isotropic, mm.hg_g()
-                    for lm in self.lights:
-                        if lm.is_spot:
-                            lm.spot_angles()
-                yield tuple(sorted((k, repr(v)) for k, v in _HELD.items()))
+                if held is not None:
+                    _HELD = dict(held)
+                else:
+                    # each plugin traversed once for all of these (a medium was traversed 3 times and
+                    # its phase function 3 times a frame); the scope ends before the frame is traced
+                    with one_render():
+                        for obj in self.media + self.lights:
+                            obj.validate()
+                        _HELD = {}
+                        for mm in self.media:
+                            mm.grey(), mm.grey_valued(), mm.isotropic, mm.hg_g()
+                        for lm in self.lights:
+                            if lm.is_spot:
+                                lm.spot_angles()
+                yield _held_key()
             finally:
                 _HELD = None
         return hold()

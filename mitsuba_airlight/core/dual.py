@@ -161,10 +161,11 @@ FALLBACK_NODES = 6
 #: where the whole half keeps a rung's rate at a degree of K + ``ONE_PIECE_EXTRA`` or less
 #: (:func:`merge_ratio`), else as two pieces of one ratio at K where it spans two rungs at most: a
 #: half that starts beyond the peak is mostly a rung and a sliver up to v = 1, and so it needs no
-#: loop over pieces and no edges picked per iteration. hg_halo at 512^2, paired medians of 40-60
-#: interleaved frames replayed whole against the ladder: 3.7 % and 3.0 % less frame time with one
-#: piece at (3,), 1.4 % with (3, 6), 0.8 % more with the two pieces; as a merge of the ladder's last
-#: two pieces inside its loop, 1 %. ``()``: always the ladder
+#: loop over pieces and no edges picked per iteration. hg_halo at 512^2, both together: 1.880x ->
+#: 1.791x the floor (``scripts/frame_replay.py --also ladder``); ad hoc, paired medians of 40-60
+#: interleaved frames replayed whole: 3.7 % and 3.0 % less frame time with one piece at (3,), 1.4 %
+#: with (3, 6), 0.8 % more with the two pieces; as a merge of the ladder's last two pieces inside its
+#: loop, 1 %. ``()``: always the ladder
 ONE_PIECE_EXTRA = (3,)
 #: ... for K >= 2 and a one-piece degree up to 16, where :func:`merge_ratio` and the product rule's
 #: weights are measured (K = 2 ... 10; weights to K = 16, :mod:`~mitsuba_airlight.core.angular`)

@@ -211,10 +211,15 @@ class AirlightIntegrator(AnalyticBase):
             for group in self._light_loops(mm, wavelengths)[0]:
                 _group_stack(group, wavelengths)
 
-    def traces_without_host_reads(self, model) -> bool:
+    def traces_without_host_reads(self, model, derivative: bool = False) -> bool:
         """Every light of every medium goes through a light loop or the single point light's direct
-        kernel: the per-light kernels compact their rays (the count is read back)."""
-        if not model.lights or mi.is_spectral or getattr(self, "_gradients", True):
+        kernel: the per-light kernels compact their rays (the count is read back). A derivative pass
+        loops over no lights (:meth:`_light_loops`): only the direct kernel."""
+        if not model.lights or mi.is_spectral:
+            return False
+        if derivative:
+            return all(not mm.lights or self._single_point(mm) for mm in model.media)
+        if getattr(self, "_gradients", True):
             return False
         return all(not mm.lights or self._single_point(mm) or not self._light_groups(mm)[1] for mm in model.media)
 

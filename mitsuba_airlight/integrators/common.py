@@ -21,7 +21,8 @@ from mitsuba_airlight.model.lanes import loop_sum
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
                                           _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
 from mitsuba_airlight.model.params import (Kept, collected, kept_unchanged, literals, no_collection, one_render,
-                                           differentiable, provided, slot, state, traverse)
+                                           differentiable, parameter, provided, slot, standing_in, state,
+                                           traverse, untraversed)
 
 #: a scene without shapes passes its segments' end t = inf as a literal (see ``sample``), so that the
 #: trace folds what only bounded segments need (``scripts/kernel_profile.py``, variant ``ends traced``)
@@ -33,6 +34,10 @@ FREEZE_SEGMENTS = True
 #: ``render`` replays the whole frame (camera rays, segments, surfaces, film) from a ``dr.freeze``
 #: recording where it can (:meth:`AnalyticBase._render_replayed`), and else the medium segments alone
 FREEZE_FRAMES = True
+#: ``render_backward`` replays the reverse-mode pass (camera samples, the film's adjoint, the
+#: radiance's adjoint) from a ``dr.freeze`` recording where it is traced without host reads
+#: (:meth:`AnalyticBase._backward_replayed`)
+FREEZE_BACKWARD = True
 #: recordings kept per integrator (the least recently used dropped beyond): a configuration is the
 #: frame key of :meth:`AnalyticBase.prepare_frame`, the medium and the ray count
 FROZEN_LIMIT = 16
@@ -182,32 +187,33 @@ class AnalyticBase(mi.SamplingIntegrator):
                   for lm, cone in zip(self._model.lights, self._model.host_cones())}
         return occ, shares
 
-    def prepare_frame(self, scene):
+    def prepare_frame(self, scene, derivative: bool = False):
         """A context for one frame traced without reading anything back to the host (``dr.freeze``
         records such a frame once and replays it, :mod:`mitsuba_airlight.tools.frames`): the scene
         model validated and its host values held (:meth:`SceneModel.hold_host_values`), the occluders
         and each light's share of them read. Yields the key of everything the traced frame depends on
         beyond the Dr.Jit values of the scene (a new key means a new recording), or None when this
-        frame cannot be traced without host reads (:meth:`traces_without_host_reads`)."""
+        frame cannot be traced without host reads (:meth:`traces_without_host_reads`). ``derivative``:
+        for a derivative pass (prepared in full, and not kept for the next frame)."""
         import contextlib
 
         @contextlib.contextmanager
         def frame():
             model = self.model(scene)
-            last, now = self._unchanged_since_prepared(scene, model)
+            last, now = (None, None) if derivative else self._unchanged_since_prepared(scene, model)
             with contextlib.ExitStack() as holding:
                 if last is not None:
                     holding.enter_context(model.hold_host_values(last["held"]))
                     key, self._prepared = last["key"], last["prepared"]
                 else:
-                    key = self._prepare(scene, model, holding, now)
+                    key = self._prepare(scene, model, holding, now, derivative)
                 try:
                     yield key if self._prepared else None
                 finally:
                     self._prepared = False
         return frame()
 
-    def _prepare(self, scene, model, holding, now):
+    def _prepare(self, scene, model, holding, now, derivative=False):
         """:meth:`prepare_frame`'s work: the host values held (until ``holding`` ends), the occluders
         refreshed, the key made; kept with the scene's parameter state ``now`` for the next frame."""
         # each plugin traversed once while the host values are read (the street's 16 spots were
@@ -220,7 +226,7 @@ class AnalyticBase(mi.SamplingIntegrator):
             # (the model's serial: what it decided when built; the scene's parameters that are not
             # Dr.Jit variables: literals in the trace)
             key = (model.serial, held, tuple(self._occluder_key(lm) for lm in model.lights), literals(scene))
-            self._prepared = self.traces_without_host_reads(model)
+            self._prepared = self.traces_without_host_reads(model, derivative)
         if id(self) not in _PREPARED:
             # (the record holds the scene's parameter arrays: dropped with its integrator)
             weakref.finalize(self, _PREPARED.pop, id(self), None)
@@ -258,9 +264,9 @@ class AnalyticBase(mi.SamplingIntegrator):
         occ = self.occluders_of(lm)
         return (tuple((c.kind, c.faces, c.sphere, c.tube) for c in occ.convex), occ.sampled is not None)
 
-    def traces_without_host_reads(self, model) -> bool:
-        """Whether a prepared frame of this scene is traced without host reads (the subclass knows
-        its paths; by default: no)."""
+    def traces_without_host_reads(self, model, derivative: bool = False) -> bool:
+        """Whether a prepared frame of this scene (``derivative``: its derivative pass) is traced
+        without host reads (the subclass knows its paths; by default: no)."""
         return False
 
     def occluders_of(self, lm):
@@ -375,7 +381,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         are its inputs. Not replayed: frames with host reads (the key is None), inside another
         recording (:class:`~mitsuba_airlight.tools.frames.FrozenFrames`), under Dr.Jit's kernel history
         (a recording that meets its host callback aborts the process), an undeveloped film, and
-        after a streak of recording frames (:meth:`_count_frame_recording`). (``mi.render`` asks for
+        after a streak of recording frames (:meth:`_count_recording`). (``mi.render`` asks for
         an unevaluated image: a replay's is evaluated.)"""
         if not FREEZE_FRAMES or self.frames_unfrozen_because or not develop or \
                 dr.flag(dr.JitFlag.FreezingScope) or dr.flag(dr.JitFlag.KernelHistory):
@@ -394,7 +400,7 @@ class AnalyticBase(mi.SamplingIntegrator):
             if refused:
                 self.frames_unfrozen_because = refused
                 return None
-        self._count_frame_recording(config, self.frame_recordings() > n)
+        self._count_recording("frames", config, self.frame_recordings() > n)
         return img
 
     def _replay(self, name, body, ask, config, *args):
@@ -422,22 +428,25 @@ class AnalyticBase(mi.SamplingIntegrator):
         frozen = self.__dict__.get(name)
         return 0 if frozen is None else frozen.n_recordings
 
-    def _count_frame_recording(self, config, recorded: bool):
-        """Stops the whole-frame replays after :data:`RECORDING_STREAK` frames in a row that recorded
-        a key not seen lately (one of the last :data:`FROZEN_LIMIT`): a value the trace decides in
-        Python changing at every frame (a recording frame costs about two traced ones). Recordings of
-        keys seen before do not count: Dr.Jit records a key's second frame again where a literal input
-        of its first changed, so sensors rendered in turn would have counted."""
-        seen = self.__dict__.setdefault("_frame_keys", {})
+    def _count_recording(self, kind: str, config, recorded: bool):
+        """Stops the replays of ``kind`` ("frames": :meth:`_render_replayed`, "backward":
+        :meth:`_backward_replayed`) after :data:`RECORDING_STREAK` calls in a row that recorded a key
+        not seen lately (one of the last :data:`FROZEN_LIMIT`): a value the trace decides in Python
+        changing at every call (HG g in an optimization; a recording costs about two traced passes).
+        Recordings of keys seen before do not count: Dr.Jit records a key's second call again where
+        a literal input of its first changed, so sensors rendered in turn would have counted."""
+        seen = self.__dict__.setdefault(f"_{kind}_keys", {})
         new = seen.pop(config, None) is None
         seen[config] = True
         if len(seen) > FROZEN_LIMIT:
             del seen[next(iter(seen))]
-        self._frame_streak = getattr(self, "_frame_streak", 0) + 1 if recorded and new else 0
-        if self._frame_streak >= RECORDING_STREAK:
-            self.frames_unfrozen_because = (f"the frame recorded again in {RECORDING_STREAK} frames in a row "
-                                            f"(a value the trace decides in Python changes at every frame)")
-            self._frozen_frames.clear()
+        streak = self.__dict__.get(f"_{kind}_streak", 0) + 1 if recorded and new else 0
+        self.__dict__[f"_{kind}_streak"] = streak
+        if streak >= RECORDING_STREAK:
+            what = "the frame" if kind == "frames" else "the reverse-mode pass"
+            setattr(self, f"{kind}_unfrozen_because", f"{what} recorded again in {RECORDING_STREAK} calls in a row "
+                                                       f"(a value the trace decides in Python changes at every call)")
+            self.__dict__[f"_frozen_{kind}"].clear()
 
     @staticmethod
     def _sensor_key(sensor) -> tuple:
@@ -515,7 +524,8 @@ class AnalyticBase(mi.SamplingIntegrator):
         if isinstance(sensor, int):
             sensor = scene.sensors()[sensor]
         self.model(scene)
-        self._refresh_occluders()
+        if not getattr(self, "_prepared", False):     # (prepare_frame read them for this pass)
+            self._refresh_occluders()
         sampler, spp = ADIntegrator.prepare(self, sensor, seed, spp, [])
         ray, weight, pos = ADIntegrator.sample_rays(self, scene, sensor, sampler)
         return sensor, sampler, spp, ray, weight, pos
@@ -551,7 +561,57 @@ class AnalyticBase(mi.SamplingIntegrator):
             return self._splat(sensor.film(), spp, pos, dL * weight, mi.Float(0.0), ray.wavelengths)
 
     def render_backward(self, scene, params, grad_in, sensor=0, seed=0, spp=0):
-        with self._host_values_read(scene), dr.suspend_grad():
+        if self._backward_replayed(scene, sensor, seed, spp, grad_in):
+            return
+        with self._host_values_read(scene):
+            self._backward_pass(scene, sensor, seed, spp, grad_in)
+
+    #: why this integrator's reverse-mode passes are no longer replayed (:meth:`_backward_replayed`)
+    backward_unfrozen_because = None
+
+    def _backward_replayed(self, scene, sensor, seed, spp, grad_in) -> bool:
+        """Whether the reverse-mode pass was replayed from a ``dr.freeze`` recording of
+        :meth:`_backward_pass`, whose Python tracing is then done once per configuration. Keyed as a
+        frame (:meth:`_render_replayed`); its inputs are the scene, the sensor, the seed, the image's
+        adjoint and the parameters that Dr.Jit's traversal of the scene misses
+        (:func:`params.untraversed`); Dr.Jit propagates the derivatives to the inputs' variables from
+        inside the recording. Not replayed: a pass with host reads (:meth:`traces_without_host_reads`
+        of a derivative pass: lights on compacted rays), inside another recording, under the kernel
+        history, and after Dr.Jit refused to record (:attr:`backward_unfrozen_because`)."""
+        if not FREEZE_BACKWARD or self.backward_unfrozen_because or \
+                dr.flag(dr.JitFlag.FreezingScope) or dr.flag(dr.JitFlag.KernelHistory):
+            return False
+        if isinstance(sensor, int):
+            sensor = scene.sensors()[sensor]
+        with self.prepare_frame(scene, derivative=True) as key:
+            if key is None:
+                return False
+            pairs = untraversed([mm.phase for mm in self.model(scene).media])
+            spp = spp if spp else sensor.sampler().sample_count()
+            config = RecordingKey(key, spp, self._sensor_key(sensor), mi.variant(), self._described(), pairs)
+            n = self.backward_recordings()
+            _, refused = self._replay("_frozen_backward", self._backward_body, lambda: None, config, scene, sensor,
+                                      dr.opaque(mi.UInt32, seed), grad_in, [parameter(pl, n) for pl, n in pairs])
+        if refused:
+            self.backward_unfrozen_because = refused
+            return False
+        self._count_recording("backward", config, self.backward_recordings() > n)
+        return True
+
+    def backward_recordings(self) -> int:
+        """How many times this integrator recorded a reverse-mode pass (:meth:`_backward_replayed`)."""
+        return self._recordings("_frozen_backward")
+
+    def _backward_body(self, config, scene, sensor, seed, grad_in, values):
+        """What :meth:`_backward_replayed` records: the pass, the untraversed parameters read from
+        their inputs."""
+        with standing_in(config.values[-1], values):
+            self._backward_pass(scene, sensor, seed, config.values[1], grad_in)
+
+    def _backward_pass(self, scene, sensor, seed, spp, grad_in):
+        """The reverse-mode pass: the adjoint of the film (d loss / d L per camera sample), then of
+        the radiance (:meth:`_backward_radiance`)."""
+        with dr.suspend_grad():
             sensor, sampler, spp, ray, weight, pos = self._camera_samples(scene, sensor, seed, spp)
             with dr.resume_grad():
                 stand_in = dr.zeros(mi.Spectrum, dr.width(pos))

@@ -59,7 +59,7 @@ class FloorIntegrator(mi.SamplingIntegrator):
             if not (v == v and abs(v) != float("inf")):
                 raise SceneError(f"floor: parameter '{k}' must be finite, got {v}")
 
-    def prepare_frame(self, scene):
+    def prepare_frame(self, scene, derivative: bool = False):
         """The frame reads nothing back to the host and depends on nothing beyond the scene's Dr.Jit
         values: :class:`~mitsuba_airlight.tools.frames.FrozenFrames` records it once (key ``()``),
         so frozen frames of ``airlight`` are compared with frozen frames of the floor."""

@@ -340,6 +340,46 @@ def kept_unchanged(where: Slot, plugins, make, settle=None):
     return where.get(key, make if settle is None else (lambda: settle(make())), held)
 
 
+#: parameters that ``dr.freeze`` does not find where it traverses a recording's inputs, by plugin
+#: class: Mitsuba 3.9.1's HG phase function registers no traversal callback for its ``g``, so a
+#: replay reads the ``g`` of its recording (its value is a key of every recording that reads it, a
+#: host value, but its derivative went nowhere: ``tests/test_frozen_frames.py``)
+UNTRAVERSED = {"HGPhaseFunction": ("g",)}
+#: inside a recording handed them (:func:`standing_in`): (id(plugin), name) -> the recording's input
+_STANDING_IN = None
+
+
+def untraversed(plugins) -> tuple:
+    """((plugin, name), ...) of the parameters of ``plugins`` listed in :data:`UNTRAVERSED`."""
+    return tuple((pl, name) for pl in plugins for name in UNTRAVERSED.get(pl.class_name(), ()))
+
+
+def parameter(plugin, name: str):
+    """Parameter ``name`` of ``plugin`` as the trace reads it: ``traverse(plugin)[name]``, or inside
+    a recording the input standing in for it (:func:`standing_in`)."""
+    if _STANDING_IN is not None:
+        hit = _STANDING_IN.get((id(plugin), name))
+        if hit is not None:
+            return hit
+    return traverse(plugin)[name]
+
+
+@contextlib.contextmanager
+def standing_in(pairs, values):
+    """Inside a ``dr.freeze`` recording: :func:`parameter` returns for each ``(plugin, name)`` of
+    ``pairs`` its entry of ``values`` (the recording's inputs, passed as ``[parameter(plugin, name)
+    for ...]``), so that a replay reads the parameter's current variable and its derivative reaches
+    it."""
+    global _STANDING_IN
+    outer = _STANDING_IN
+    _STANDING_IN = dict(outer or {})
+    _STANDING_IN.update({(id(pl), name): v for (pl, name), v in zip(pairs, values)})
+    try:
+        yield
+    finally:
+        _STANDING_IN = outer
+
+
 @contextlib.contextmanager
 def no_collection():
     """Python's cyclic garbage collector paused inside (a ``dr.freeze`` call): an integrator freed by

@@ -25,7 +25,7 @@ import numpy as np
 
 from mitsuba_airlight.core import angular
 from mitsuba_airlight.model.lanes import Packed, stacked
-from mitsuba_airlight.model.params import (host, host_matrix, kept_unchanged, one_render,
+from mitsuba_airlight.model.params import (host, host_matrix, kept_unchanged, one_render, parameter,
                                            per_render, slot, traverse)
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
@@ -132,7 +132,7 @@ class MediumModel:
         """HG asymmetry as the plugin's own (opaque) array, None for other phases."""
         if self.phase.class_name() != HG:
             return None
-        return mi.Float(traverse(self.phase)["g"])
+        return mi.Float(parameter(self.phase, "g"))
 
     def params(self):
         return traverse(self.medium)
@@ -520,7 +520,7 @@ def phase_fn(phase, d, wavelengths, active=True):
     if name == ISOTROPIC:
         return lambda to_light, cos: mi.Float(angular.INV_FOURPI)
     if name == HG:
-        g = broadcast(mi.Float(traverse(phase)["g"]), dr.width(d))
+        g = broadcast(mi.Float(parameter(phase, "g")), dr.width(d))
         return lambda to_light, cos: angular.hg(cos, g)
     return lambda to_light, cos: phase_value(phase, d, d + to_light, to_light, wavelengths, active)
 

@@ -20,6 +20,8 @@ that round's primal, so load from other jobs on the machine moves both sides of 
 * with ``--per-channel``: ``reverse[sigma_t]`` and ``reverse`` once more with a grey sigma_t
   integrated per channel (what the model does once the channels differ; by default a grey sigma_t
   integrates once, ``dual._linearized``), in the same rounds;
+* with ``--traced``: ``reverse`` once more with its derivative pass traced at every call
+  (``common.FREEZE_BACKWARD`` off: no ``dr.freeze`` replay), in the same rounds;
 
 and the peak memory of each phase (Dr.Jit's allocator watermark, and the process's peak RSS).
 Writes ``DIR/d_image_d_sigma_t.png`` (the forward-mode gradient image, channel sum, diverging
@@ -69,6 +71,8 @@ def main(argv=None) -> int:
     ap.add_argument("--each", action="store_true", help="also one reverse phase per parameter")
     ap.add_argument("--per-channel", action="store_true",
                     help="also reverse phases with a grey sigma_t integrated per channel")
+    ap.add_argument("--traced", action="store_true",
+                    help="also the reverse phase with its derivative pass traced (no dr.freeze replay)")
     args = ap.parse_args(argv)
 
     import drjit as dr
@@ -216,6 +220,19 @@ def main(argv=None) -> int:
             return pc
         phase("reverse_all_per_channel", "reverse (all), sigma_t per channel", per_channel(reverse(list(keys.values()))))
         phase("reverse_sigma_t_per_channel", "reverse (sigma_t), per channel", per_channel(reverse([st_key])))
+    if args.traced:
+        from mitsuba_airlight.integrators import common
+
+        def traced(run):
+            def tr():
+                common.FREEZE_BACKWARD = False
+                try:
+                    run()
+                finally:
+                    common.FREEZE_BACKWARD = True
+            tr.backward_s = run.backward_s
+            return tr
+        phase("reverse_all_traced", "reverse (all), traced", traced(reverse(list(keys.values()))))
     # all but the light position (a point light's width-1 position, read by Mitsuba's emitter
     # code too): reported apart
     no_pos = [k for n, k in keys.items() if not n.startswith("position") and not k.endswith(".position")]
@@ -280,6 +297,7 @@ def main(argv=None) -> int:
             ("reverse_no_position", "reverse, all but the light position"),
             ("reverse_sigma_t", "reverse, sigma_t only"), ("forward_sigma_t", "forward, sigma_t"),
             ("reverse_all_per_channel", "reverse, all parameters, a grey sigma_t per channel"),
+            ("reverse_all_traced", "reverse, all parameters, derivative pass traced"),
             ("reverse_sigma_t_per_channel", "reverse, sigma_t only, per channel"))
     rows += tuple((k, phases[k][0]) for k in phases if k.startswith("reverse_") and k not in dict(rows))
     for k, label in [(k, label) for k, label in rows if k in res]:

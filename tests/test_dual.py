@@ -124,8 +124,11 @@ def test_open_fog_branches_match_the_select_path(g, monkeypatch):
     gives (the derivative passes' path), to float32 rounding: a mix of bounded, unbounded, short and
     zero-length segments, ahead of and behind the light, point light and spot. (Both with the near
     half's pieces as the ladder makes them: one piece for the whole half, ``dual.ONE_PIECE_EXTRA``, is a
-    primal pass's choice of rule, checked against the reference by ``test_one_piece_near_half_*``.)"""
+    primal pass's choice of rule, checked against the reference by ``test_one_piece_near_half_*``, and
+    the rule in asinh(v / eps), ``dual.SINH_DERIVATIVES``, a derivative pass's, checked by
+    ``tests/test_gradients.py::test_narrow_forward_lobe_*``.)"""
     monkeypatch.setattr(dual, "ONE_PIECE_EXTRA", ())
+    monkeypatch.setattr(dual, "SINH_DERIVATIVES", False)
     o, d, p, tb = hard_rays.uniform_rays(96, seed=11)
     tb = np.array(tb, dtype=float)
     tb[::3] = np.inf

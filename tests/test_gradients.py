@@ -120,7 +120,9 @@ CORE_CASES = [  # (label, g, isotropic_path, rays)
     ("isotropic exact path", 0.0, True, _hard_rays(10)),
     ("HG g=0.4", 0.4, False, _hard_rays(20)),
     ("HG g=-0.3", -0.3, False, _hard_rays(30)),
+    ("HG g=0.9", 0.9, False, _hard_rays(60) + random_rays(2, 65, st=10.0)),
     ("HG g=0.99", 0.99, False, random_rays(4, 40) + random_rays(2, 41, h=1e-4) + random_rays(2, 42, st=1e-6)),
+    ("HG g=0.999", 0.999, False, _hard_rays(80)),
     ("HG g=-0.99", -0.99, False, random_rays(4, 50) + random_rays(2, 51, h=1e-4) + random_rays(2, 52, st=1e-6)),
 ]
 
@@ -152,6 +154,37 @@ def _check_core(label, g, iso, rays, tol):
 @pytest.mark.parametrize("label,g,iso,rays", CORE_CASES, ids=[c[0] for c in CORE_CASES])
 def test_core_gradients_match_reference_finite_differences(label, g, iso, rays):
     _check_core(label, g, iso, rays, 1e-3)
+
+
+NARROW_LOBES = {0.9: _hard_rays(60) + random_rays(2, 65, st=10.0), 0.99: _hard_rays(70) + random_rays(2, 75, st=10.0),
+                0.999: _hard_rays(80)}
+
+
+@pytest.mark.parametrize("g", sorted(NARROW_LOBES))
+def test_narrow_forward_lobe_gradients_within_1e_5(g):
+    """A forward lobe's near half in derivative passes: one rule in u = asinh(v/eps)
+    (``dual._sinh_rule_v``) on hard rays (thin, thick up to sigma_t = 10, lights 1e-4 from the ray,
+    infinite segments): every derivative within 1e-5 of the reference's central differences
+    (measured worst 6.7e-6, d/dp at g = 0.9; the ladder's pieces: 3.1e-4, d/dg at g = 0.999)."""
+    _check_core(f"HG g={g}", g, False, NARROW_LOBES[g], 1e-5)
+
+
+@pytest.mark.parametrize("g", sorted(NARROW_LOBES))
+def test_derivative_pass_value_as_accurate_as_the_primal(g):
+    """The value a derivative pass integrates (its near half by ``dual._sinh_rule_v``) is no further
+    from the float64 quadrature than the primal's (the ladder, or one or two pieces), on the rays
+    above: measured 3.2e-7 / 1.2e-6 (g = 0.9), 1.3e-8 / 2.4e-5 (0.99), 1.6e-6 / 7.7e-5 (0.999)."""
+    rays = NARROW_LOBES[g]
+    ref = np.array([ref_value(r, g) for r in rays])
+    L_derivative, _ = core_gradients(rays, g)
+    col = lambda k: np.array([r[k] for r in rays], dtype=float)  # noqa: E731
+    vec = lambda k: Array3f64(*(_f64(col(k)[:, i]) for i in range(3)))  # noqa: E731
+    G, I = _f64(np.full(len(rays), g)), _f64(col("I"))
+    L_primal = dual.inscatter(vec("o"), vec("d"), _f64(col("ta")), _f64(col("tb")), vec("p"),
+                              dual.Medium([_f64(col("st"))], [_f64(col("ss"))]),
+                              lambda wl, cos: [angular.hg(cos, G) * I], peak_g=G)[0].numpy()
+    err = lambda L: float(np.max(np.abs(np.asarray(L) - ref) / np.abs(ref)))  # noqa: E731
+    assert np.all(ref > 0) and err(L_derivative) <= err(L_primal), (err(L_derivative), err(L_primal))
 
 
 ALIGNED_RAY = dict(o=[1.0168262786662374, -1.4567682446941592, 0.263589274161203],

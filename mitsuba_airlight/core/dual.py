@@ -170,6 +170,17 @@ ONE_PIECE_EXTRA = (3,)
 #: ... for K >= 2 and a one-piece degree up to 16, where :func:`merge_ratio` and the product rule's
 #: weights are measured (K = 2 ... 10; weights to K = 16, :mod:`~mitsuba_airlight.core.angular`)
 ONE_PIECE_MAX_DEGREE = 16
+#: derivative passes integrate a forward HG lobe's near half (rungs only: no kinks, no light path G)
+#: by one Gauss–Legendre rule in u = asinh(v / eps) (:func:`_sinh_rule_v`) of :func:`sinh_nodes`
+#: nodes (K = 6: 13 at g = 0.9, where the ladder has 4 pieces of 7 nodes) instead of the ladder's
+#: pieces (they cannot branch: the adjoint of a symbolic ``if`` was 10 kernels, docs/gradients.md).
+#: Against the float64 quadrature's central differences (``tests/test_gradients.py``, thin, thick up
+#: to sigma_t = 10, lights 1e-4 from the ray, infinite segments), the worst derivative at g = 0.9,
+#: 0.99, 0.999 is 6.7e-6, 2.2e-6, 3.8e-6 (the ladder: 2.2e-4, 2.3e-4, 3.1e-4), and the pass's value
+#: is closer to the quadrature than the primal's (3.2e-7 against 1.2e-6 at g = 0.9). hg_halo's reverse
+#: pass over every parameter at 256^2, 1 spp: 4.07-4.37x -> 3.67-3.95x the primal
+#: (``scripts/gradients.py``). False: the ladder's pieces
+SINH_DERIVATIVES = True
 #: "no kink here" in v (v > 0 on both halves): clipped to a piece's low end, it adds a zero-width piece
 NO_KINK_V = -1.0
 #: "no kink here" in w (w in [-1, 0)): likewise below every far piece
@@ -633,12 +644,15 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
     # pieces between breakpoints may be empty: skipped under symbolic ifs in primal passes (f's
     # values stand for every parameter f reads)
     skip = _branches(geo.h, medium.sigma_t, medium.sigma_s, ln.r0, ln.r1, ln.s0, ln.s1, ln.R_b)
+    # derivative passes: such a near half in one rule in u = asinh(v / eps) (:func:`_sinh_rule_v`)
+    sinh = (sinh_nodes(K, len(plan.ladder)), _peak_width(F, spec.g)) if one and not skip and SINH_DERIVATIVES \
+        else None
     out = [F(0.0) for _ in range(nc)]
     for gi, st in enumerate(medium.sigma_t):
         H = st * geo.h
         e = _endpoint_terms(geo, hv, st, ih, plan.reduced)
         near = _residual_v(geo, st, H, f, K, hv.v_a, hv.v_n, bps_near,
-                           lambda v, c: ln.r0[c] + ln.r1[c] * v, nc, ih, skip, hold=not skip, one=one)
+                           lambda v, c: ln.r0[c] + ln.r1[c] * v, nc, ih, skip, hold=not skip, one=one, sinh=sinh)
         far_v = _maybe_empty(lambda lo, hi: _residual_v(geo, st, H, f, K, lo, hi, bps_far,
                                                         lambda v, c: ln.s0[c] - ln.s1[c] / v, nc, ih, skip),
                              hv.v_f, ln.v_top, nc, skip and w_only is not None)
@@ -671,7 +685,8 @@ def _anisotropic(geo, ends, medium: Medium, spec: LightSpec, kinks_v) -> list:
 # e^{H/w} as w -> 0), and nodes held in v or w resolve the derivative poorly (d/dp 6.5e-3 off for a
 # light 1e-4 from the ray behind the camera, 0.21 at g = -0.99: tests/test_gradients.py's core rays).
 # The lines stay differentiated: held, they leave the rule the whole of f's derivative to integrate
-# (d/dI 4e-3 off at g = -0.99).
+# (d/dI 4e-3 off at g = -0.99). A forward HG lobe's near half (its ladder's rungs alone) is held as
+# one piece in u = asinh(v / eps), integrated by :func:`_sinh_rule_v` (:data:`SINH_DERIVATIVES`).
 
 def _near_ends(geo, hv: _Halves, f: Angular, st, ih, ln: _Lines):
     """The near residual's Leibniz terms, zero in value: per channel ih [T R dv] from v_a to v_n
@@ -698,7 +713,7 @@ def _near_ends(geo, hv: _Halves, f: Angular, st, ih, ln: _Lines):
 # --------------------------------------------------------------------------------------------
 
 def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.0, skip=False, hold=False,
-                one=False):
+                one=False, sinh=None):
     """Sum over the pieces of [v_lo, v_hi] (split at bps) of int e^{-Hv}(f-l)/(1+v^2) dv,
     times e^{-sigma_t t_h} (carried by T at each piece's low end), times ``ih`` (applied before T).
     ``skip``: the pieces in a symbolic loop, each under a symbolic ``if`` on being non-empty
@@ -706,10 +721,13 @@ def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.
     passes, whose ends' terms :func:`_near_ends` adds). ``one``: the breakpoints are an HG ladder's
     rungs alone; in primal passes, lanes whose whole [v_lo, v_hi] :func:`merge_ratio` allows take it
     as one piece, those it spans two rungs at most as two (:data:`ONE_PIECE_EXTRA`), the others the
-    ladder's pieces."""
+    ladder's pieces. ``sinh``: (N, eps), the held half in one N-node rule in u = asinh(v/eps)
+    instead (:func:`_sinh_rule_v`, derivative passes)."""
     edges = [v_lo] + [dr.clip(b, v_lo, v_hi) for b in bps] + [v_hi]
     if hold:
         edges = [dr.detach(e) for e in edges]
+    if hold and sinh is not None:
+        return _sinh_rule_v(geo, sigma_t, angular_fn, sinh[0], edges[0], edges[-1], sinh[1], line, nc, ih)
 
     def rule(KK, lo, hi):
         return _piece_v(geo, sigma_t, H, angular_fn, KK, lo, hi, line, nc, ih)
@@ -725,6 +743,51 @@ def _residual_v(geo, sigma_t, H, angular_fn, K, v_lo, v_hi, bps, line, nc, ih=1.
     return dr.if_stmt((v_lo, v_hi), level > 0, lambda lo, hi: _by_degree(level - 1, degrees, rule, lo, hi),
                       lambda lo, hi: dr.if_stmt((lo, hi), two, lambda lo, hi: _two_pieces(rule, K, lo, hi),
                                                 pieces))
+
+
+def _sinh_rule_v(geo, sigma_t, angular_fn, N, lo, hi, eps, line, nc, ih):
+    """ih int_lo^hi T(v) (f - l)/(1+v^2) dv by the N-node Gauss–Legendre rule in u = asinh(v/eps)
+    (dv = sqrt(eps^2 + v^2) du): a forward lobe's near half in derivative passes, where ``lo``, ``hi``
+    and ``eps`` are held (the nodes carry no derivative; :func:`_near_ends` adds the ends'). The map
+    puts the lobe's poles v = ±i eps at u = ±i pi/2 whatever eps, and turns T's e^{-Hv} into a
+    smooth step of width O(1) in u, so one rule spans what the ladder splits into rungs
+    (:func:`sinh_nodes`)."""
+    F = type(geo.h)
+    u_lo, u_hi = dr.asinh(lo / eps), dr.asinh(hi / eps)
+    a, c = 0.5 * (u_hi - u_lo), 0.5 * (u_hi + u_lo)
+    tau, weights = angular.gauss_legendre(N)
+    acc = [F(0.0) for _ in range(nc)]
+    for tj, wj in zip(tau, weights):
+        v = eps * dr.sinh(dr.fma(a, float(tj), c))
+        _, xpos, wl, cos = geo.point_v(v)
+        fv = angular_fn(wl, cos, xpos)
+        k = (float(wj) * dr.sqrt(dr.fma(v, v, eps * eps))) * (0.5 * cos.one_plus) * _T_v(geo, sigma_t, v)
+        for ch in range(nc):
+            acc[ch] = dr.fma(k, fv[ch] - line(v, ch), acc[ch])
+    return [dr.select(hi > lo, (a * ih) * x, 0.0) for x in acc]
+
+
+def sinh_nodes(K: int, rungs: int) -> int:
+    r"""Nodes of :func:`_sinh_rule_v` for a plan of ``rungs`` ladder rungs at degree K. The plan's lobe
+    width is eps > 4^-rungs, so a near half (v in (0, 1]) spans at most a = asinh(4^rungs)/2 each side
+    of its centre in u. Its integrand's singularities lie on Im u = ±pi/2 (f's poles v = ±i eps; those
+    of 1/(1+v^2), v = ±i, at Re u >= asinh(1/eps), beyond the half's end): the Bernstein ellipse of
+    semi-minor axis pi/2, :math:`
+ho = q + \sqrt{1 + q^2}`, q = (pi/2)/a, and N is the least with
+    :math:`
+ho^N \ge 
+ho(4)^{K+1}` = 3^{K+1}, a ladder rung's rate (:func:`merge_ratio`). K = 6: 13
+    nodes at 3 rungs (g = 0.9; the ladder: 4 pieces of 7), 16 at 4 (g = 0.99: 5 of 7), 23 at 6."""
+    a = 0.5 * math.asinh(4.0 ** rungs)
+    q = 0.5 * math.pi / a
+    rho = q + math.sqrt(1.0 + q * q)
+    return max(1, math.ceil((K + 1) * math.log(3.0) / math.log(rho) - 1e-9))
+
+
+def _peak_width(F, g):
+    """The HG lobe's width eps in v (:func:`~.light.hg_peak_width`) from the detached g (an array, or
+    a Python float)."""
+    return hg_peak_width(F(dr.detach(g)) if dr.is_array_v(g) else F(float(g)))
 
 
 def _two_pieces(rule, K, lo, hi):

@@ -205,34 +205,27 @@ def main(argv=None) -> int:
         for n, k in keys.items():
             if k != st_key:
                 phase(f"reverse_{n}", f"reverse ({n})", reverse([k]))
+    def patched(run, owner, name, value):
+        """``run`` with ``owner.name`` set to ``value`` while it runs (its backward times shared)."""
+        def call():
+            before = getattr(owner, name)
+            setattr(owner, name, value)
+            try:
+                run()
+            finally:
+                setattr(owner, name, before)
+        call.backward_s = run.backward_s
+        return call
+
     if args.per_channel:
         from mitsuba_airlight.model.scene import MediumModel
-
-        def per_channel(run):
-            def pc():
-                orig = MediumModel.grey_valued
-                MediumModel.grey_valued = lambda self: False
-                try:
-                    run()
-                finally:
-                    MediumModel.grey_valued = orig
-            pc.backward_s = run.backward_s
-            return pc
+        per_channel = lambda run: patched(run, MediumModel, "grey_valued", lambda self: False)  # noqa: E731
         phase("reverse_all_per_channel", "reverse (all), sigma_t per channel", per_channel(reverse(list(keys.values()))))
         phase("reverse_sigma_t_per_channel", "reverse (sigma_t), per channel", per_channel(reverse([st_key])))
     if args.traced:
         from mitsuba_airlight.integrators import common
-
-        def traced(run):
-            def tr():
-                common.FREEZE_BACKWARD = False
-                try:
-                    run()
-                finally:
-                    common.FREEZE_BACKWARD = True
-            tr.backward_s = run.backward_s
-            return tr
-        phase("reverse_all_traced", "reverse (all), traced", traced(reverse(list(keys.values()))))
+        phase("reverse_all_traced", "reverse (all), traced",
+              patched(reverse(list(keys.values())), common, "FREEZE_BACKWARD", False))
     # all but the light position (a point light's width-1 position, read by Mitsuba's emitter
     # code too): reported apart
     no_pos = [k for n, k in keys.items() if not n.startswith("position") and not k.endswith(".position")]

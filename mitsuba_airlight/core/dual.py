@@ -476,7 +476,7 @@ def _peak_breakpoints(geo, hv: _Halves, plan: FitPlan, g):
     if not plan.ladder:
         return [], [], None, None
     F = type(geo.h)
-    width = hg_peak_width(F(dr.detach(g)) if dr.is_array_v(g) else F(float(g)))
+    width = _peak_width(F, g)
     n = len(plan.ladder)
     if plan.forward:
         s = dr.maximum(hv.v_a, width)

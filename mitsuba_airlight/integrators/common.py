@@ -383,25 +383,40 @@ class AnalyticBase(mi.SamplingIntegrator):
         (a recording that meets its host callback aborts the process), an undeveloped film, and
         after a streak of recording frames (:meth:`_count_recording`). (``mi.render`` asks for
         an unevaluated image: a replay's is evaluated.)"""
-        if not FREEZE_FRAMES or self.frames_unfrozen_because or not develop or \
-                dr.flag(dr.JitFlag.FreezingScope) or dr.flag(dr.JitFlag.KernelHistory):
+        if not FREEZE_FRAMES or not develop:
             return None
+        return self._replayed_pass("frames", self._frame_body, lambda: self.frame_inputs(self.model(scene)),
+                                   scene, sensor, seed, spp, (evaluate,))[1]
+
+    def _replayed_pass(self, kind, body, ask, scene, sensor, seed, spp, extra, *inputs, derivative=False):
+        """(replayed, result) of a pass of ``kind`` ("frames": :meth:`_render_replayed`, "backward":
+        :meth:`_backward_replayed`) replayed from the recording ``_frozen_<kind>`` of ``body(config,
+        scene, sensor, seed, *inputs)`` (:meth:`_replay`, handed the kept values ``ask()`` asks for).
+        Keyed by :meth:`prepare_frame`'s key (``derivative``: a derivative pass's), the sample count,
+        the sensor, the variant, the integrator's parameters and ``extra`` (read back by ``body``
+        from ``config.values[5:]``). (False, None) where it is not replayed: the pass has host reads
+        (the key is None), runs inside another recording or under Dr.Jit's kernel history (a
+        recording that meets its host callback aborts the process), Dr.Jit refused to record
+        (``<kind>_unfrozen_because`` says why), or after a streak of recordings
+        (:meth:`_count_recording`)."""
+        if getattr(self, f"{kind}_unfrozen_because") or dr.flag(dr.JitFlag.FreezingScope) or \
+                dr.flag(dr.JitFlag.KernelHistory):
+            return False, None
         if isinstance(sensor, int):
             sensor = scene.sensors()[sensor]
-        with self.prepare_frame(scene) as key:
+        with self.prepare_frame(scene, derivative) as key:
             if key is None:
-                return None
+                return False, None
             spp = spp if spp else sensor.sampler().sample_count()
-            config = RecordingKey(key, spp, evaluate, self._sensor_key(sensor), mi.variant(), self._described())
-            n = self.frame_recordings()
-            img, refused = self._replay("_frozen_frames", self._frame_body,
-                                        lambda: self.frame_inputs(self.model(scene)),
-                                        config, scene, sensor, dr.opaque(mi.UInt32, seed))
+            config = RecordingKey(key, spp, self._sensor_key(sensor), mi.variant(), self._described(), *extra)
+            n = self._recordings(f"_frozen_{kind}")
+            result, refused = self._replay(f"_frozen_{kind}", body, ask, config, scene, sensor,
+                                           dr.opaque(mi.UInt32, seed), *inputs)
             if refused:
-                self.frames_unfrozen_because = refused
-                return None
-        self._count_recording("frames", config, self.frame_recordings() > n)
-        return img
+                setattr(self, f"{kind}_unfrozen_because", refused)
+                return False, None
+        self._count_recording(kind, config, self._recordings(f"_frozen_{kind}") > n)
+        return True, result
 
     def _replay(self, name, body, ask, config, *args):
         """``(result, None)`` of ``body(config, *args)`` replayed from the ``dr.freeze`` recording kept
@@ -459,7 +474,7 @@ class AnalyticBase(mi.SamplingIntegrator):
 
     def _frame_body(self, config, scene, sensor, seed):
         """What :meth:`_render_replayed` records: one frame, its medium segments traced in it."""
-        return self._render_once(scene, sensor, seed, config.values[1], True, config.values[2])
+        return self._render_once(scene, sensor, seed, config.values[1], True, config.values[5])
 
     def frame_inputs(self, model):
         """Ask for the kept values (:class:`params.Slot`) a frame reads, so that its recording is
@@ -578,25 +593,11 @@ class AnalyticBase(mi.SamplingIntegrator):
         inside the recording. Not replayed: a pass with host reads (:meth:`traces_without_host_reads`
         of a derivative pass: lights on compacted rays), inside another recording, under the kernel
         history, and after Dr.Jit refused to record (:attr:`backward_unfrozen_because`)."""
-        if not FREEZE_BACKWARD or self.backward_unfrozen_because or \
-                dr.flag(dr.JitFlag.FreezingScope) or dr.flag(dr.JitFlag.KernelHistory):
+        if not FREEZE_BACKWARD:
             return False
-        if isinstance(sensor, int):
-            sensor = scene.sensors()[sensor]
-        with self.prepare_frame(scene, derivative=True) as key:
-            if key is None:
-                return False
-            pairs = untraversed([mm.phase for mm in self.model(scene).media])
-            spp = spp if spp else sensor.sampler().sample_count()
-            config = RecordingKey(key, spp, self._sensor_key(sensor), mi.variant(), self._described(), pairs)
-            n = self.backward_recordings()
-            _, refused = self._replay("_frozen_backward", self._backward_body, lambda: None, config, scene, sensor,
-                                      dr.opaque(mi.UInt32, seed), grad_in, [parameter(pl, n) for pl, n in pairs])
-        if refused:
-            self.backward_unfrozen_because = refused
-            return False
-        self._count_recording("backward", config, self.backward_recordings() > n)
-        return True
+        pairs = untraversed([mm.phase for mm in self.model(scene).media])
+        return self._replayed_pass("backward", self._backward_body, lambda: None, scene, sensor, seed, spp, (pairs,),
+                                   grad_in, [parameter(plugin, name) for plugin, name in pairs], derivative=True)[0]
 
     def backward_recordings(self) -> int:
         """How many times this integrator recorded a reverse-mode pass (:meth:`_backward_replayed`)."""

@@ -343,7 +343,7 @@ def kept_unchanged(where: Slot, plugins, make, settle=None):
 #: parameters that ``dr.freeze`` does not find where it traverses a recording's inputs, by plugin
 #: class: Mitsuba 3.9.1's HG phase function registers no traversal callback for its ``g``, so a
 #: replay reads the ``g`` of its recording (its value is a key of every recording that reads it, a
-#: host value, but its derivative went nowhere: ``tests/test_frozen_frames.py``)
+#: host value, but its derivative went nowhere: ``tests/test_frozen_backward.py``)
 UNTRAVERSED = {"HGPhaseFunction": ("g",)}
 #: inside a recording handed them (:func:`standing_in`): (id(plugin), name) -> the recording's input
 _STANDING_IN = None

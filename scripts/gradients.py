@@ -80,6 +80,7 @@ def main(argv=None) -> int:
     from mitsuba_airlight.tools.render import ensure_variant, load_scene
     ensure_variant("llvm_ad_rgb")
     from mitsuba_airlight.tools.io import atomic_path, check_writable, write_exr, write_json
+    from mitsuba_airlight.model.params import matrix_of
 
     out = Path(args.output)
     files = {"png": out / "d_image_d_sigma_t.png", "exr": out / "d_image_d_sigma_t.exr",
@@ -192,7 +193,7 @@ def main(argv=None) -> int:
                 dr.disable_grad(params[k])
             params.update()
             # (a transform's gradient is a transform: its matrix)
-            run.grads = {k: np.asarray(getattr(g, "matrix", g), dtype=float).ravel().tolist()
+            run.grads = {k: np.asarray(matrix_of(g), dtype=float).ravel().tolist()
                          for k, g in zip(which, grads)}
         run.backward_s = []
         return run

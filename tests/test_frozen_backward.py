@@ -4,8 +4,9 @@
 Checked: the gradients of every parameter (sigma_t, albedo, HG g, the light's intensity and
 position) from replayed passes equal those of passes traced without any recording, for new parameter
 values, image adjoints and seeds, without recording again; HG g, which Dr.Jit's traversal of the
-scene misses in Mitsuba 3.9.1, is handed in and differentiated in replays too; a pass that reads the
-host (a spot light's compacted rays) is traced; a key that changes at every call (HG g in an
+scene misses in Mitsuba 3.9.1, is handed in and differentiated in replays too; a spot light's
+compacted rays, deferred to a pass of their own, replay too as its cone moves; a pass that reads the
+host (sampled visibility) is traced; a key that changes at every call (HG g in an
 optimization) stops the replays, and the gradients stay right.
 """
 from __future__ import annotations
@@ -22,6 +23,8 @@ import mitsuba_airlight
 mitsuba_airlight.register("llvm_ad_rgb")
 
 from mitsuba_airlight.integrators import common  # noqa: E402
+from mitsuba_airlight.model.lanes import compacted  # noqa: E402
+from mitsuba_airlight.model.params import matrix_of  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 HALO = {"sigma_t": "fog.sigma_t.value.value", "albedo": "fog.albedo.value.value", "g": "fog.phase_function.g",
@@ -44,7 +47,8 @@ def _gradients(scene, integ, keys, frozen, monkeypatch, seed=0, weight=1.0, valu
     h, w = img.shape[:2]
     pattern = np.sin(np.arange(h * w * 3, dtype=np.float32) * 0.37).reshape(h, w, 3) * weight + 1.0
     dr.backward(dr.mean(img * mi.TensorXf(pattern), axis=None))
-    out = {k: np.array(dr.grad(params[k])).ravel().copy() for k in keys}
+    # (a transform's gradient is a transform: its matrix)
+    out = {k: np.array(matrix_of(dr.grad(params[k]))).ravel().copy() for k in keys}
     for k in keys:
         dr.disable_grad(params[k])
     params.update()
@@ -105,15 +109,99 @@ def test_replayed_reverse_pass_differentiates_hg_g(monkeypatch):
 
 
 def test_a_reverse_pass_with_host_reads_is_traced(monkeypatch):
-    """A spot light's derivative pass integrates the rays its cone reaches, compacted (the count is
-    read back): not recorded, and its gradients are a traced pass's."""
+    """A light with sampled visibility (the floor found by visibility queries, ``shadow_exact``
+    off) integrates the rays it reaches, compacted, inside the pass (the count is read back, its
+    jitter drawn from the pass's sampler): not recorded, and its gradients are a traced pass's."""
     scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=24, res_y=16)
-    integ = mi.load_dict({"type": "airlight"})
+    integ = mi.load_dict({"type": "airlight", "shadow_exact": False})
     keys = ["fog.sigma_t.value.value", "spot.intensity.value"]
     for _ in range(2):
         got = _gradients(scene, integ, keys, True, monkeypatch)
     assert integ.backward_recordings() == 0
-    assert _agree(got, _gradients(scene, mi.load_dict({"type": "airlight"}), keys, False, monkeypatch))
+    assert _agree(got, _gradients(scene, mi.load_dict({"type": "airlight", "shadow_exact": False}), keys, False,
+                                  monkeypatch))
+
+
+SPOT = ["fog.sigma_t.value.value", "fog.albedo.value.value", "fog.phase_function.g", "spot.intensity.value",
+        "spot.to_world"]
+
+
+def _turned(scene, degrees):
+    """spot_floor's spot pose turned by ``degrees`` about the world's vertical through the spot."""
+    base = mi.ScalarTransform4f().look_at(origin=[-1.5, 4.5, -1], target=[0.8, 0, 0.5], up=[0, 1, 0])
+    to = mi.ScalarTransform4f().translate([-1.5, 4.5, -1]) @ mi.ScalarTransform4f().rotate([0, 1, 0], degrees) @ \
+        mi.ScalarTransform4f().translate([1.5, -4.5, 1])
+    return {"spot.to_world": mi.Transform4f(to @ base)}
+
+
+def _lit_counts(monkeypatch):
+    """The lit-lane counts of the deferred lights' compactions (``common.compacted``), as they come."""
+    counts = []
+
+    def counted(mask):
+        out = compacted(mask)
+        counts.append(out[2])
+        return out
+    monkeypatch.setattr(common, "compacted", counted)
+    return counts
+
+
+def test_a_spot_lights_reverse_pass_is_replayed_as_its_cone_moves(monkeypatch):
+    """A spot light on compacted rays (spot_floor, the floor a closed-form occluder): the reverse pass
+    defers the light (``common.DEFER_LIGHTS``) and both recordings replay. Its gradients, the pose's
+    included, equal those of passes traced without deferring while the cone turns (the lit count
+    changes at every call) and while it lights no ray at all (turned under the floor: no derivative
+    of the fog's light; the floor's own light is unaffected)."""
+    scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=24, res_y=16)
+    integ = mi.load_dict({"type": "airlight"})
+    counts = _lit_counts(monkeypatch)
+    for i, degrees in enumerate([0, 0, 25, -30, 0]):
+        values = _turned(scene, degrees)
+        got = _gradients(scene, integ, SPOT, True, monkeypatch, values=values, seed=i)
+        assert len(counts) == i + 1
+        monkeypatch.setattr(common, "DEFER_LIGHTS", False)
+        want = _gradients(scene, mi.load_dict({"type": "airlight"}), SPOT, False, monkeypatch, values=values, seed=i)
+        monkeypatch.setattr(common, "DEFER_LIGHTS", True)
+        assert _agree(got, want), (degrees, got, want)
+    assert integ.backward_unfrozen_because is None
+    assert integ.backward_recordings() <= 2 and integ._recordings("_frozen_lights") <= 2
+    assert len(set(counts[1:4])) == 3 and min(counts) > 20, counts
+
+
+def test_a_spot_that_lights_one_ray_is_padded(monkeypatch):
+    """spot_floor at 2x1 pixels: the spot lights one lane of one ray, padded to two
+    (``lanes.MIN_LANES``, the copy's adjoint zero). Its gradients equal a traced pass's, in replays."""
+    scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=2, res_y=1)
+    integ = mi.load_dict({"type": "airlight"})
+    counts = _lit_counts(monkeypatch)
+    for i in range(3):
+        got = _gradients(scene, integ, SPOT, True, monkeypatch, seed=i)
+        monkeypatch.setattr(common, "DEFER_LIGHTS", False)
+        want = _gradients(scene, mi.load_dict({"type": "airlight"}), SPOT, False, monkeypatch, seed=i)
+        monkeypatch.setattr(common, "DEFER_LIGHTS", True)
+        assert _agree(got, want), (got, want)
+    assert counts == [1, 1, 1] and integ.backward_recordings() <= 2
+
+
+def test_a_spot_that_lights_no_fog_has_no_fog_derivative(monkeypatch):
+    """spot_floor's spot pointed up, its cone outside every camera ray's segment (the deferred light
+    lights no lane: its pass is skipped): the fog's derivatives equal a traced pass's, also in the
+    replays after a recording that lit rays."""
+    scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=24, res_y=16)
+    integ = mi.load_dict({"type": "airlight"})
+    up = {"spot.to_world": mi.Transform4f(mi.ScalarTransform4f().look_at(origin=[-1.5, 4.5, -1],
+                                                                           target=[-1.5, 9, -1], up=[0, 0, 1]))}
+    keys = ["fog.albedo.value.value", "fog.sigma_t.value.value", "spot.intensity.value"]
+    counts = _lit_counts(monkeypatch)
+    _gradients(scene, integ, keys, True, monkeypatch)
+    for _ in range(2):
+        got = _gradients(scene, integ, keys, True, monkeypatch, values=up)
+    assert counts[0] > 100 and counts[1:] == [0, 0], counts
+    monkeypatch.setattr(common, "DEFER_LIGHTS", False)
+    want = _gradients(scene, mi.load_dict({"type": "airlight"}), keys, False, monkeypatch, values=up)
+    for k in keys:
+        assert np.all(np.isfinite(got[k])) and np.allclose(got[k], want[k], rtol=2e-5, atol=0), (k, got[k], want[k])
+    assert integ.backward_recordings() <= 2
 
 
 def test_a_key_that_changes_at_every_call_stops_the_replays(monkeypatch):

@@ -24,6 +24,7 @@ import mitsuba_airlight
 from mitsuba_airlight.core import angular, dual
 from mitsuba_airlight.tools import fit
 from mitsuba_airlight import reference
+from mitsuba_airlight.model.params import matrix_of
 
 mi.set_variant("llvm_ad_rgb")
 mitsuba_airlight.register()
@@ -443,12 +444,25 @@ def test_prbvolpath_sigma_t_gradient(statistics):
 # ---------------------------------------------------------------------------------------------
 # the integrator's own render_forward / render_backward against Mitsuba's default
 # ---------------------------------------------------------------------------------------------
+def _through_the_render(integ, scene, params, grad_in, sensor, seed, spp):
+    """What Mitsuba's default derivative passes compute (its ``Integrator::render_backward`` and
+    ``render_forward``): AD through a whole render, the film included. (Called as
+    ``mi.SamplingIntegrator.render_backward(integ, ...)``, Mitsuba dispatches to the integrator's
+    own Python override: not a reference.) Returns the reverse pass's contraction with ``grad_in``
+    as an image whose adjoint is set (the caller traverses), or the render (the caller
+    propagates a tangent)."""
+    with dr.resume_grad():
+        img = integ.render(scene, sensor, seed, spp)
+    return img if grad_in is None else img * grad_in
+
+
 @pytest.mark.parametrize("rfilter", ["gaussian", "box"])
 def test_own_derivative_passes_match_mitsuba_default(rfilter):
     """AnalyticBase.render_forward/render_backward skip Mitsuba's second primal evaluation (they
-    differentiate the splat of a stand-in and the radiance apart). They must give what Mitsuba's
-    default SamplingIntegrator passes (AD through a full re-render and the film) give, also with a
-    filter whose footprint covers several pixels."""
+    differentiate the splat of a stand-in and the radiance apart; reverse mode defers the lights it
+    integrates on compacted rays, :meth:`AnalyticBase._backward_lights`). They must give what AD
+    through a full re-render and the film gives, also with a filter whose footprint covers several
+    pixels."""
     xml = fit.demo_scene_xml(res=12, spp=4, sampler="stratified", g=0.6).replace(
         '<rfilter type="box"/>', f'<rfilter type="{rfilter}"/>')
     scene = mi.load_string(xml)
@@ -457,17 +471,27 @@ def test_own_derivative_passes_match_mitsuba_default(rfilter):
     keys = [KEYS[k] for k in ("sigma_t", "albedo", "g", "intensity")]
     rng = np.random.default_rng(3)
     grad_in = mi.TensorXf(rng.uniform(-1, 1, (12, 12, 3)).astype(np.float32))
+
+    def backward_through(integ, scene, params, grad_in, sensor, seed, spp):
+        dr.backward(dr.sum(_through_the_render(integ, scene, params, grad_in, sensor, seed, spp), axis=None))
+
+    def forward_through(integ, scene, params, sensor, seed, spp):
+        img = _through_the_render(integ, scene, params, None, sensor, seed, spp)
+        dr.forward_to(img)
+        return dr.grad(img)
+
     got = {}
     for name, backward, forward in (("own", type(integ).render_backward, type(integ).render_forward),
-                                    ("mitsuba", mi.SamplingIntegrator.render_backward,
-                                     mi.SamplingIntegrator.render_forward)):
-        for k in keys:
-            dr.enable_grad(params[k])
-        params.update()
-        backward(integ, scene, params, grad_in, 0, 5, 4)
-        rev = [np.asarray(dr.grad(params[k]), dtype=float).ravel() for k in keys]
-        for k in keys:
-            dr.disable_grad(params[k])
+                                    ("mitsuba", backward_through, forward_through)):
+        for _ in range(2):      # (the second call replays the reverse pass)
+            for k in keys:
+                dr.enable_grad(params[k])
+            params.update()
+            backward(integ, scene, params, grad_in, 0, 5, 4)
+            rev = [np.asarray(dr.grad(params[k]), dtype=float).ravel() for k in keys]
+            for k in keys:
+                dr.disable_grad(params[k])
+            params.update()
         p = params[KEYS["sigma_t"]]
         dr.enable_grad(p)
         params.update()
@@ -476,6 +500,7 @@ def test_own_derivative_passes_match_mitsuba_default(rfilter):
         dr.disable_grad(p)
         params.update()
         got[name] = (rev, fwd)
+    assert integ.backward_recordings() >= 1 and integ.backward_unfrozen_because is None
     for a, b, k in zip(got["own"][0], got["mitsuba"][0], keys):
         assert np.all(np.abs(b) > 0), k
         np.testing.assert_allclose(a, b, rtol=2e-5, err_msg=k)
@@ -508,7 +533,7 @@ def _backward_kernels(scene, params, keys, n_rays):
             dr.kernel_history()
             dr.backward(loss)
             grads = [dr.grad(params[k]) for k in keys]
-            dr.eval([getattr(g, "matrix", g) for g in grads])
+            dr.eval([matrix_of(g) for g in grads])
             dr.sync_thread()
             hist = dr.kernel_history()
             for k in keys:
@@ -518,7 +543,7 @@ def _backward_kernels(scene, params, keys, n_rays):
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     jit = [e["operation_count"] for e in hist if e["type"] == dr.KernelType.JIT and e["size"] >= n_rays]
     reductions = [e for e in hist if e["type"] == dr.KernelType.BlockReduce and e["size"] == n_rays]
-    return jit, reductions, [np.asarray(getattr(g, "matrix", g), dtype=float).ravel() for g in grads]
+    return jit, reductions, [np.asarray(matrix_of(g), dtype=float).ravel() for g in grads]
 
 
 def _halo(res=RES):

@@ -10,7 +10,7 @@ from mitsuba_airlight.core.light import LitLight
 from mitsuba_airlight.model import shadows
 from mitsuba_airlight.model.scene import (SceneError, broadcast, light_spec, medium_coefficients,
                                           spectrum_channels, spectrum_from_channels, stack_lights)
-from mitsuba_airlight.integrators.common import AnalyticBase
+from mitsuba_airlight.integrators.common import AnalyticBase, NotRecordable
 from mitsuba_airlight.model.lanes import Packed, compacted as _compacted, loop_sum
 from mitsuba_airlight.model.params import slot
 
@@ -159,17 +159,7 @@ class AirlightIntegrator(AnalyticBase):
 
     def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active, sampler=None):
         """Single scattering from the lights of medium ``mm`` along [t_a, t_b] of ray (o, d)."""
-        sigma_s, sigma_t = medium_coefficients(mm.medium, o, wavelengths, active)  # a direct call, no vcall
-        # widened once (the direct call returns the width-1 parameters): in reverse mode each use of a
-        # width-1 value is a reduction kernel of its own (~90 per pass on hg_halo; spot scenes aborted)
-        sigma_s, sigma_t = broadcast(sigma_s, dr.width(o)), broadcast(sigma_t, dr.width(o))
-        st, ss = spectrum_channels(sigma_t), spectrum_channels(sigma_s)
-        if mm.grey():
-            med = dual.Medium([st[0]], ss)
-        elif len(st) > 1 and mm.grey_valued():     # a grey σ_t differentiated per channel
-            med = dual.Medium([dr.detach(st[0])], ss, sigma_t_ad=st)
-        else:
-            med = dual.Medium(st, ss)
+        med = self._medium(mm, o, wavelengths, active)
         if self._single_point(mm):
             lm = mm.lights[0]
             return dr.select(active, self.light_radiance(mm, lm, o, d, [(t_a, t_b)], wavelengths,
@@ -194,8 +184,55 @@ class AirlightIntegrator(AnalyticBase):
                 prm = lm.light_params(wavelengths)
                 mask &= self.light_bound(mm, prm, geo, o, med) >= self.light_cutoff
             pieces = self.lit_pieces(lm, o, d, t_in, t_out, mask, sampler, p)
+            if self.defers(lm):
+                total += self.deferred_stand_in(mm, lm, _stacked(pieces, n)[0], len(pieces), o, d, t_a, t_b,
+                                                wavelengths)
+                continue
+            if self._recording_backward:
+                # (its compaction's count, read back, would be a literal of the recording)
+                raise NotRecordable("a light on compacted rays whose radiance's value the reverse-mode pass "
+                                    "reads (a camera transmittance with derivatives multiplies it)")
             self._add_light(total, mm, lm, *_stacked(pieces, n), o, d, wavelengths, med)
         return dr.select(active, total, 0.0)
+
+    @staticmethod
+    def _medium(mm, o, wavelengths, active):
+        """The :class:`dual.Medium` of ``mm`` at the rays' width: grey σ_t integrated once, and
+        differentiated per channel where it is grey only in value."""
+        sigma_s, sigma_t = medium_coefficients(mm.medium, o, wavelengths, active)  # a direct call, no vcall
+        # widened once (the direct call returns the width-1 parameters): in reverse mode each use of a
+        # width-1 value is a reduction kernel of its own (~90 per pass on hg_halo; spot scenes aborted)
+        sigma_s, sigma_t = broadcast(sigma_s, dr.width(o)), broadcast(sigma_t, dr.width(o))
+        st, ss = spectrum_channels(sigma_t), spectrum_channels(sigma_s)
+        if mm.grey():
+            return dual.Medium([st[0]], ss)
+        if len(st) > 1 and mm.grey_valued():     # a grey σ_t differentiated per channel
+            return dual.Medium([dr.detach(st[0])], ss, sigma_t_ad=st)
+        return dual.Medium(st, ss)
+
+    def deferred_radiance(self, light, idx, ray):
+        """A light deferred from the reverse-mode pass (:meth:`AnalyticBase.deferred_stand_in`) on its
+        compacted lanes ``idx`` (``ray``: their rays): what :meth:`segment_radiance` integrates for it
+        there, its lit interval and pieces found again on those rays (so that their derivatives in
+        the light's pose are kept)."""
+        mm = self._model.media[light.medium]
+        lm = mm.lights[light.light]
+        at = lambda x: x if dr.width(x) == 1 else dr.gather(type(x), x, ray)  # noqa: E731  (t_a: a literal)
+        o, d, t_a = at(light.o), at(light.d), at(light.t_a)
+        w = dr.width(idx)
+        t_b = dr.full(mi.Float, dr.inf, w) if light.t_b is None else at(light.t_b)
+        wl = at(light.wavelengths) if dr.size_v(light.wavelengths) != 0 else light.wavelengths
+        p = lm.wide_position(w)
+        t_in, t_out = lm.lit_interval(lm.geometry(o, d, p), t_a, t_b, p, lm.wide_cone(w))
+        pieces = self.lit_pieces(lm, o, d, t_in, t_out, mi.Bool(True), None, p)
+        assert len(pieces) == light.pieces, "a deferred light's pieces differ from the pass's"
+        a, b = pieces[0][1:]
+        if len(pieces) > 1:
+            piece = idx // dr.width(light.o)
+            for j, (_, a_j, b_j) in enumerate(pieces[1:], 1):
+                a, b = dr.select(piece == j, a_j, a), dr.select(piece == j, b_j, b)
+        return mi.Spectrum(self.light_radiance(mm, lm, o, d, [(a, b)], wl, mi.Bool(True),
+                                               self._medium(mm, o, wl, True)))
 
     def replays(self, mm) -> bool:
         """Not the exact path of one point light in an isotropic medium (no fit, no loop): its trace
@@ -214,11 +251,13 @@ class AirlightIntegrator(AnalyticBase):
     def traces_without_host_reads(self, model, derivative: bool = False) -> bool:
         """Every light of every medium goes through a light loop or the single point light's direct
         kernel: the per-light kernels compact their rays (the count is read back). A derivative pass
-        loops over no lights (:meth:`_light_loops`): only the direct kernel."""
+        loops over no lights (:meth:`_light_loops`): only the direct kernel, and lights that its
+        reverse mode defers to passes of their own (:meth:`AnalyticBase.deferrable`)."""
         if not model.lights or mi.is_spectral:
             return False
         if derivative:
-            return all(not mm.lights or self._single_point(mm) for mm in model.media)
+            return all(not mm.lights or self._single_point(mm) or all(self.deferrable(lm) for lm in mm.lights)
+                       for mm in model.media)
         if getattr(self, "_gradients", True):
             return False
         return all(not mm.lights or self._single_point(mm) or not self._light_groups(mm)[1] for mm in model.media)

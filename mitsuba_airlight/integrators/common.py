@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import contextlib
 import weakref
+from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 from mitsuba_airlight.model import shadows
-from mitsuba_airlight.model.lanes import loop_sum
+from mitsuba_airlight.model.lanes import compacted, loop_sum
 from mitsuba_airlight.model.scene import (SceneModel, SceneError, broadcast, medium_coefficients, transmittance,
                                           _is_null_bsdf, spectrum_from_channels, stack_lights, tracks_gradients)
 from mitsuba_airlight.model.params import (Kept, collected, kept_unchanged, literals, no_collection, one_render,
@@ -38,6 +39,11 @@ FREEZE_FRAMES = True
 #: radiance's adjoint) from a ``dr.freeze`` recording where it is traced without host reads
 #: (:meth:`AnalyticBase._backward_replayed`)
 FREEZE_BACKWARD = True
+#: ``render_backward`` integrates the lights that ``airlight`` evaluates on compacted rays in passes of
+#: their own after the main reverse-mode pass (:meth:`AnalyticBase._backward_lights`): the main pass
+#: then compacts nothing and is replayed, and so is each light's pass, handed its compacted rays (Dr.Jit
+#: records a recording that compacts beside an LLVM scatter-reduce, e.g. the film's, again at every call)
+DEFER_LIGHTS = True
 #: recordings kept per integrator (the least recently used dropped beyond): a configuration is the
 #: frame key of :meth:`AnalyticBase.prepare_frame`, the medium and the ray count
 FROZEN_LIMIT = 16
@@ -86,6 +92,40 @@ def _hashable(value):
         return value
     except TypeError:
         return ("id", id(value))
+
+
+@dataclass
+class DeferredLight:
+    """A light whose radiance a reverse-mode pass integrates after its main pass, on the rays it
+    lights (:meth:`AnalyticBase._backward_lights`). ``medium``, ``light``: indices in the scene model;
+    ``pieces``: lit pieces per ray, stacked (lane ``j n + r`` is piece ``j`` of ray ``r``, ``n`` rays);
+    ``mask``: the lanes lit; ``adjoint``: d loss / d (the light's radiance) per ray (while the main
+    pass is traced: the stand-in it added in place of that radiance); the segment ``o``, ``d``,
+    ``t_a``, ``t_b`` (None: unbounded, a literal in the trace) and the rays' ``wavelengths``. A
+    dataclass, so that ``dr.freeze`` traverses it (the main pass's recording returns these)."""
+    medium: int
+    light: int
+    pieces: int
+    mask: object
+    adjoint: object
+    o: object
+    d: object
+    t_a: object
+    t_b: object
+    wavelengths: object
+
+    def detached(self) -> "DeferredLight":
+        """The record after the main pass's traversal: the stand-in's gradient as the adjoint, the
+        arrays detached and evaluated."""
+        arrays = [dr.detach(x) if x is not None and dr.is_diff_v(x) else x
+                  for x in (self.mask, dr.grad(self.adjoint), self.o, self.d, self.t_a, self.t_b, self.wavelengths)]
+        dr.eval([x for x in arrays if x is not None])
+        return DeferredLight(self.medium, self.light, self.pieces, *arrays)
+
+
+class NotRecordable(RuntimeError):
+    """Raised inside a recording that could not replay correctly (a pass that would read back from
+    the host): :meth:`AnalyticBase._replay` refuses it, naming why."""
 
 
 def _with_provided(body):
@@ -388,7 +428,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         return self._replayed_pass("frames", self._frame_body, lambda: self.frame_inputs(self.model(scene)),
                                    scene, sensor, seed, spp, (evaluate,))[1]
 
-    def _replayed_pass(self, kind, body, ask, scene, sensor, seed, spp, extra, *inputs, derivative=False):
+    def _replayed_pass(self, kind, body, ask, scene, sensor, seed, spp, extra, *inputs, derivative=False, then=None):
         """(replayed, result) of a pass of ``kind`` ("frames": :meth:`_render_replayed`, "backward":
         :meth:`_backward_replayed`) replayed from the recording ``_frozen_<kind>`` of ``body(config,
         scene, sensor, seed, *inputs)`` (:meth:`_replay`, handed the kept values ``ask()`` asks for).
@@ -398,7 +438,8 @@ class AnalyticBase(mi.SamplingIntegrator):
         (the key is None), runs inside another recording or under Dr.Jit's kernel history (a
         recording that meets its host callback aborts the process), Dr.Jit refused to record
         (``<kind>_unfrozen_because`` says why), or after a streak of recordings
-        (:meth:`_count_recording`)."""
+        (:meth:`_count_recording`). ``then(result, config)``: run after the replay, while the
+        frame's host values are still held."""
         if getattr(self, f"{kind}_unfrozen_because") or dr.flag(dr.JitFlag.FreezingScope) or \
                 dr.flag(dr.JitFlag.KernelHistory):
             return False, None
@@ -410,30 +451,35 @@ class AnalyticBase(mi.SamplingIntegrator):
             spp = spp if spp else sensor.sampler().sample_count()
             config = RecordingKey(key, spp, self._sensor_key(sensor), mi.variant(), self._described(), *extra)
             n = self._recordings(f"_frozen_{kind}")
-            result, refused = self._replay(f"_frozen_{kind}", body, ask, config, scene, sensor,
-                                           dr.opaque(mi.UInt32, seed), *inputs)
+            seed = mi.UInt32(seed)      # (Mitsuba's own passes call with a UInt32 seed)
+            dr.make_opaque(seed)
+            result, refused = self._replay(f"_frozen_{kind}", body, ask, config, scene, sensor, seed, *inputs)
             if refused:
                 setattr(self, f"{kind}_unfrozen_because", refused)
                 return False, None
+            if then is not None:
+                then(result, config)
         self._count_recording(kind, config, self._recordings(f"_frozen_{kind}") > n)
         return True, result
 
-    def _replay(self, name, body, ask, config, *args):
+    def _replay(self, name, body, ask, config, *args, limit=FROZEN_LIMIT):
         """``(result, None)`` of ``body(config, *args)`` replayed from the ``dr.freeze`` recording kept
-        as attribute ``name`` (made on first use, :data:`FROZEN_LIMIT` configurations), handed the kept
-        values that ``ask()`` asks for (:func:`params.collected`, read inside through
+        as attribute ``name`` (made on first use, ``limit`` configurations), handed the kept values
+        that ``ask()`` asks for (:func:`params.collected`, read inside through
         :func:`params.provided`), with Python's collector paused (:func:`params.no_collection`); or
-        ``(None, reason)`` where Dr.Jit refuses to record (it raises)."""
+        ``(None, reason)`` where Dr.Jit refuses to record (it raises, or the body raised
+        :class:`NotRecordable`)."""
         frozen = self.__dict__.get(name)
         if frozen is None:
-            frozen = self.__dict__[name] = dr.freeze(_with_provided(body), limit=FROZEN_LIMIT,
-                                                     warn_after=4 * FROZEN_LIMIT)
+            frozen = self.__dict__[name] = dr.freeze(_with_provided(body), limit=limit, warn_after=4 * limit)
         with collected() as slots:
             ask()
         try:
             with no_collection():
                 return frozen(slots, [s.value for s in slots], config, *args), None
         except RuntimeError as e:
+            if isinstance(e.__cause__, NotRecordable):
+                return None, str(e.__cause__)
             if "record" not in str(e):
                 raise
             return None, str(e).splitlines()[0]
@@ -579,25 +625,28 @@ class AnalyticBase(mi.SamplingIntegrator):
         if self._backward_replayed(scene, sensor, seed, spp, grad_in):
             return
         with self._host_values_read(scene):
-            self._backward_pass(scene, sensor, seed, spp, grad_in)
+            self._backward_lights(scene, self._backward_pass(scene, sensor, seed, spp, grad_in))
 
     #: why this integrator's reverse-mode passes are no longer replayed (:meth:`_backward_replayed`)
     backward_unfrozen_because = None
 
     def _backward_replayed(self, scene, sensor, seed, spp, grad_in) -> bool:
         """Whether the reverse-mode pass was replayed from a ``dr.freeze`` recording of
-        :meth:`_backward_pass`, whose Python tracing is then done once per configuration. Keyed as a
-        frame (:meth:`_render_replayed`); its inputs are the scene, the sensor, the seed, the image's
+        :meth:`_backward_pass` (and its deferred lights from theirs, :meth:`_backward_lights`), whose
+        Python tracing is then done once per configuration. Keyed as a frame
+        (:meth:`_render_replayed`); its inputs are the scene, the sensor, the seed, the image's
         adjoint and the parameters that Dr.Jit's traversal of the scene misses
         (:func:`params.untraversed`); Dr.Jit propagates the derivatives to the inputs' variables from
         inside the recording. Not replayed: a pass with host reads (:meth:`traces_without_host_reads`
-        of a derivative pass: lights on compacted rays), inside another recording, under the kernel
-        history, and after Dr.Jit refused to record (:attr:`backward_unfrozen_because`)."""
+        of a derivative pass: lights on compacted rays that cannot be deferred), inside another
+        recording, under the kernel history, and after a refusal (:attr:`backward_unfrozen_because`)."""
         if not FREEZE_BACKWARD:
             return False
         pairs = untraversed([mm.phase for mm in self.model(scene).media])
+        values = [parameter(plugin, name) for plugin, name in pairs]
         return self._replayed_pass("backward", self._backward_body, lambda: None, scene, sensor, seed, spp, (pairs,),
-                                   grad_in, [parameter(plugin, name) for plugin, name in pairs], derivative=True)[0]
+                                   grad_in, values, derivative=True,
+                                   then=lambda lights, config: self._backward_lights(scene, lights, config, values))[0]
 
     def backward_recordings(self) -> int:
         """How many times this integrator recorded a reverse-mode pass (:meth:`_backward_replayed`)."""
@@ -605,13 +654,18 @@ class AnalyticBase(mi.SamplingIntegrator):
 
     def _backward_body(self, config, scene, sensor, seed, grad_in, values):
         """What :meth:`_backward_replayed` records: the pass, the untraversed parameters read from
-        their inputs."""
-        with standing_in(config.values[-1], values):
-            self._backward_pass(scene, sensor, seed, config.values[1], grad_in)
+        their inputs; returns its deferred lights."""
+        self._recording_backward = True
+        try:
+            with standing_in(config.values[-1], values):
+                return self._backward_pass(scene, sensor, seed, config.values[1], grad_in)
+        finally:
+            self._recording_backward = False
 
     def _backward_pass(self, scene, sensor, seed, spp, grad_in):
         """The reverse-mode pass: the adjoint of the film (d loss / d L per camera sample), then of
-        the radiance (:meth:`_backward_radiance`)."""
+        the radiance (:meth:`_backward_radiance`). Returns the lights it deferred
+        (:class:`DeferredLight`: integrated by :meth:`_backward_lights`)."""
         with dr.suspend_grad():
             sensor, sampler, spp, ray, weight, pos = self._camera_samples(scene, sensor, seed, spp)
             with dr.resume_grad():
@@ -623,14 +677,25 @@ class AnalyticBase(mi.SamplingIntegrator):
                 dr.traverse(dr.ADMode.Backward)
                 adjoint = dr.grad(stand_in) * weight
                 dr.eval(adjoint)
-                self._backward_radiance(scene, sampler, ray, sensor.get_medium(), adjoint)
+                self._deferred = [] if DEFER_LIGHTS else None
+                try:
+                    self._backward_radiance(scene, sampler, ray, sensor.get_medium(), adjoint)
+                    lights = [x.detached() for x in self._deferred or ()]
+                finally:
+                    self._deferred = None
             del ray, weight, pos, sampler
             dr.eval()
+        return lights
 
     def _backward_radiance(self, scene, sampler, ray, medium, adjoint):
         """Propagate ``adjoint`` (d loss / d L per camera sample) to the scene parameters through
-        the radiance, in one adjoint kernel. The width-1 values that :func:`broadcast` widens are
-        cut from the wide graph while it is traced (each gather reads a fresh leaf, see
+        the radiance (:meth:`_propagate`)."""
+        self._propagate(lambda: self.sample(scene, sampler, ray, medium)[0], adjoint)
+
+    def _propagate(self, trace, adjoint):
+        """Propagate ``adjoint`` to the scene parameters through the radiance ``trace()`` traces (in
+        :meth:`_derivatives_only`), in one adjoint kernel. The width-1 values that :func:`broadcast`
+        widens are cut from the wide graph while it is traced (each gather reads a fresh leaf, see
         ``broadcast.deferred``); the main traversal then ends at those leaves without evaluating
         anything mid-way, and a second traversal hands their gradients on to the values they stand
         for (width-1 work). Edges are kept through the first traversal: a value that the wide graph
@@ -638,7 +703,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         broadcast.deferred = deferred = []
         try:
             with self._derivatives_only():
-                L, _, _ = self.sample(scene, sampler, ray, medium)
+                L = trace()
         finally:
             broadcast.deferred = None
         dr.set_grad(L, adjoint)
@@ -651,6 +716,73 @@ class AnalyticBase(mi.SamplingIntegrator):
             for x, _ in deferred:
                 dr.enqueue(dr.ADMode.Backward, x)
             dr.traverse(dr.ADMode.Backward)
+
+    # -- lights deferred from the reverse-mode pass: integrated on their compacted rays after it --
+    #: the lights the reverse-mode pass being traced deferred (None outside one)
+    _deferred = None
+    #: inside :meth:`_backward_body` (a recording of the reverse-mode pass)
+    _recording_backward = False
+
+    def defers(self, lm) -> bool:
+        """Whether the reverse-mode pass being traced leaves light ``lm`` to a pass of its own
+        (:meth:`deferred_stand_in`): one whose value nothing reads (:attr:`values_read`) and whose
+        lit pieces its own pass finds again (no sampled visibility: its jitter is drawn from the
+        pass's sampler)."""
+        return self._deferred is not None and not self.values_read and self.deferrable(lm)
+
+    def deferrable(self, lm) -> bool:
+        """Whether light ``lm`` may be deferred (:meth:`defers`) in a pass whose value is not read."""
+        return DEFER_LIGHTS and not (self.shadowed(lm) and self.occluders_of(lm).sampled is not None)
+
+    def deferred_stand_in(self, mm, lm, mask, pieces, o, d, t_a, t_b, wavelengths):
+        """A stand-in for light ``lm``'s radiance on the lanes of ``mask`` (``pieces`` lit pieces per
+        ray, stacked) along the segment [t_a, t_b] of medium ``mm``: zero, with a gradient that the
+        pass's traversal fills with the light's adjoint (:class:`DeferredLight`)."""
+        S = dr.zeros(mi.Spectrum, dr.width(o))
+        dr.enable_grad(S)
+        model = self._model
+        # (a literal end, the unbounded segment of a scene without shapes, stays one in the light's
+        # pass, so that its trace folds the bounded ends there too)
+        unbounded = t_b.state == dr.VarState.Literal and not (dr.width(t_b) and dr.slice(t_b, 0) < dr.inf)
+        # (copies: the camera walk updates its ray in place at the next boundary)
+        o, d, t_a, t_b, mask = type(o)(o), type(d)(d), type(t_a)(t_a), type(t_b)(t_b), type(mask)(mask)
+        self._deferred.append(DeferredLight(model.media.index(mm), mm.lights.index(lm), pieces, mask, S, o, d, t_a,
+                                            None if unbounded else t_b, wavelengths))
+        return S
+
+    def _backward_lights(self, scene, lights, config=None, values=()):
+        """The deferred ``lights`` (:class:`DeferredLight`) of a reverse-mode pass, each on the lanes
+        it lights: compacted here (the count read back), then the light's radiance and its adjoint
+        (:meth:`_light_body`), replayed from a recording of its own where the pass was (``config``:
+        the pass's key; ``values``: its untraversed parameters; the scene an input, for its
+        parameters). A light that lights no ray has no
+        derivative; one lit lane is padded to :data:`lanes.MIN_LANES` (its copies' adjoint zero)."""
+        for light in lights:
+            idx, keep, n = compacted(light.mask)
+            if not n:
+                continue
+            if config is None:
+                self._light_body(None, scene, light, idx, keep, ())
+                continue
+            key = RecordingKey(config, light.medium, light.light, light.pieces)
+            _, refused = self._replay("_frozen_lights", self._light_body, lambda: None, key, scene, light, idx,
+                                      keep, values, limit=4 * FROZEN_LIMIT)
+            if refused:    # (not seen: the main pass's recording would have refused first)
+                raise NotRecordable(f"a deferred light's reverse-mode pass: {refused}")
+
+    def _light_body(self, config, scene, light, idx, keep, values):
+        """One deferred light's reverse-mode pass on its compacted lanes ``idx`` (``keep``: the real
+        ones): its radiance (:meth:`deferred_radiance`), the adjoint read back per ray."""
+        with standing_in(config.values[0].values[-1] if config is not None else (), values):
+            n = dr.width(light.o)
+            ray = idx % n if light.pieces > 1 else idx
+            adjoint = dr.select(keep, dr.gather(mi.Spectrum, light.adjoint, ray), 0.0)
+            self._propagate(lambda: self.deferred_radiance(light, idx, ray), adjoint)
+
+    def deferred_radiance(self, light, idx, ray):  # pragma: no cover
+        """A deferred light's radiance (:class:`DeferredLight`) on lanes ``idx`` of its stacked
+        pieces (``ray``: their rays): the subclass that defers lights integrates them."""
+        raise NotImplementedError
 
     def segment_radiance(self, mm, o, d, t_a, t_b, wavelengths, active, sampler):  # pragma: no cover
         raise NotImplementedError

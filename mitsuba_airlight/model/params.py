@@ -189,7 +189,7 @@ def _state_of(plugin):
     key, held = [], []
     for name, (handle, kind, node, _) in params.properties.items():
         value = params.get_property(handle, kind, node)
-        value = _matrix_of(value)
+        value = matrix_of(value)
         if not dr.is_jit_v(value):
             # (a scalar array, e.g. a film's size, by its values: its index is 0)
             key.append((name, _literal(value)))
@@ -202,7 +202,7 @@ def _state_of(plugin):
     return tuple(key), held
 
 
-def _matrix_of(value):
+def matrix_of(value):
     """A transform's matrix (``mi.Transform4f`` is not a Dr.Jit array), anything else as it is. (Dr.Jit
     arrays have a ``matrix`` too, a new array: a colour's was keyed by its first component alone, its
     AD variables not seen.)"""
@@ -238,7 +238,7 @@ def literals(plugin) -> tuple:
     if hit is None or hit[0] is not plugin:
         if len(_LITERAL_NAMES) >= _LIVE_LIMIT:
             _LITERAL_NAMES.clear()
-        names = tuple(n for n in params.keys() if not dr.is_jit_v(_matrix_of(params[n])))
+        names = tuple(n for n in params.keys() if not dr.is_jit_v(matrix_of(params[n])))
         hit = _LITERAL_NAMES[id(plugin)] = (plugin, names)
     return tuple((n, _literal(params[n])) for n in hit[1])
 

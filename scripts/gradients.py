@@ -22,6 +22,9 @@ that round's primal, so load from other jobs on the machine moves both sides of 
   integrates once, ``dual._linearized``), in the same rounds;
 * with ``--traced``: ``reverse`` once more with its derivative pass traced at every call
   (``common.FREEZE_BACKWARD`` off: no ``dr.freeze`` replay), in the same rounds;
+* with ``--undeferred``: ``reverse`` once more with the lights on compacted rays integrated inside
+  the reverse-mode pass (``common.DEFER_LIGHTS`` off: the pass reads their counts back and is
+  traced), in the same rounds;
 
 and the peak memory of each phase (Dr.Jit's allocator watermark, and the process's peak RSS).
 Writes ``DIR/d_image_d_sigma_t.png`` (the forward-mode gradient image, channel sum, diverging
@@ -73,6 +76,8 @@ def main(argv=None) -> int:
                     help="also reverse phases with a grey sigma_t integrated per channel")
     ap.add_argument("--traced", action="store_true",
                     help="also the reverse phase with its derivative pass traced (no dr.freeze replay)")
+    ap.add_argument("--undeferred", action="store_true",
+                    help="also the reverse phase with the lights on compacted rays left inside its pass")
     args = ap.parse_args(argv)
 
     import drjit as dr
@@ -227,6 +232,10 @@ def main(argv=None) -> int:
         from mitsuba_airlight.integrators import common
         phase("reverse_all_traced", "reverse (all), traced",
               patched(reverse(list(keys.values())), common, "FREEZE_BACKWARD", False))
+    if args.undeferred:
+        from mitsuba_airlight.integrators import common
+        phase("reverse_all_undeferred", "reverse (all), undeferred",
+              patched(reverse(list(keys.values())), common, "DEFER_LIGHTS", False))
     # all but the light position (a point light's width-1 position, read by Mitsuba's emitter
     # code too): reported apart
     no_pos = [k for n, k in keys.items() if not n.startswith("position") and not k.endswith(".position")]
@@ -292,6 +301,7 @@ def main(argv=None) -> int:
             ("reverse_sigma_t", "reverse, sigma_t only"), ("forward_sigma_t", "forward, sigma_t"),
             ("reverse_all_per_channel", "reverse, all parameters, a grey sigma_t per channel"),
             ("reverse_all_traced", "reverse, all parameters, derivative pass traced"),
+            ("reverse_all_undeferred", "reverse, all parameters, lights not deferred"),
             ("reverse_sigma_t_per_channel", "reverse, sigma_t only, per channel"))
     rows += tuple((k, phases[k][0]) for k in phases if k.startswith("reverse_") and k not in dict(rows))
     for k, label in [(k, label) for k, label in rows if k in res]:

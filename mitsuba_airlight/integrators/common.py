@@ -123,6 +123,19 @@ class DeferredLight:
         return DeferredLight(self.medium, self.light, self.pieces, *arrays)
 
 
+class Untraversed:
+    """A value Dr.Jit's traversal of the integrator (an input of every recording, through the
+    scene) does not enter: a plain object. For the occluders (:class:`shadows.Occluders`) and each
+    light's share of them: each holds a scene of its own, and the street's 16 shares added 24 ms to
+    every replay, twice (the scene's traversal and the integrator's own), more than its whole
+    frame's kernels at 128 x 96. Their shapes are the scene's (inputs anyway), their geometry is
+    read on the host (literals of the trace)."""
+    __slots__ = ("value",)
+
+    def __init__(self, value):
+        self.value = value
+
+
 class NotRecordable(RuntimeError):
     """Raised inside a recording that could not replay correctly (a pass that would read back from
     the host): :meth:`AnalyticBase._replay` refuses it, naming why."""
@@ -163,6 +176,16 @@ class AnalyticBase(mi.SamplingIntegrator):
                              f"got {self.shadow_refine}")
         self._model = None
         self._occluders = None
+
+    @property
+    def _occluders(self):
+        """The scene's occluders (:class:`shadows.Occluders`; None before the first render), held
+        :class:`Untraversed`."""
+        return self._occluders_held.value
+
+    @_occluders.setter
+    def _occluders(self, occ):
+        self._occluders_held = Untraversed(occ)
 
     def _check_depth(self, props) -> None:
         """Path-tracer parameters of ``volpath`` scenes (Mitsuba's own put ``max_depth`` and
@@ -225,7 +248,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         shares = {id(lm): kept.get(lm, (id(occ), _cone_key(cone), shapes),
                                    lambda cone=cone: (occ, occ.for_light(*cone, rest_now=now)))[1]
                   for lm, cone in zip(self._model.lights, self._model.host_cones())}
-        return occ, shares
+        return occ, Untraversed(shares)
 
     def prepare_frame(self, scene, derivative: bool = False):
         """A context for one frame traced without reading anything back to the host (``dr.freeze``
@@ -313,7 +336,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         """The occluders that can shadow light ``lm`` (:meth:`shadows.Occluders.for_light`: a spot
         only meets those in its cone), for its pose at the last ``render()`` (read again at each:
         a light moved by ``params.update()`` gets its occluders again)."""
-        cache = self.__dict__.setdefault("_light_occluders", {})
+        cache = self.__dict__.setdefault("_light_occluders", Untraversed({})).value
         if id(lm) in cache:
             return cache[id(lm)]
         if dr.flag(dr.JitFlag.SymbolicScope):

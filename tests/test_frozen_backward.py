@@ -183,6 +183,24 @@ def test_a_spot_that_lights_one_ray_is_padded(monkeypatch):
     assert counts == [1, 1, 1] and integ.backward_recordings() <= 2
 
 
+def test_a_deferred_light_that_cannot_record_is_traced(monkeypatch):
+    """Where Dr.Jit refuses a deferred light's recording (simulated), the light's pass is traced, the
+    replays stop with the reason named, and the gradients are a traced pass's."""
+    replay = common.AnalyticBase._replay
+
+    def refusing(self, name, *args, **kw):
+        return (None, "refused for the test") if name == "_frozen_lights" else replay(self, name, *args, **kw)
+    monkeypatch.setattr(common.AnalyticBase, "_replay", refusing)
+    scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=24, res_y=16)
+    integ = mi.load_dict({"type": "airlight"})
+    keys = ["fog.sigma_t.value.value", "spot.intensity.value", "spot.to_world"]
+    for _ in range(2):
+        got = _gradients(scene, integ, keys, True, monkeypatch)
+    assert "refused for the test" in integ.backward_unfrozen_because
+    monkeypatch.setattr(common, "DEFER_LIGHTS", False)
+    assert _agree(got, _gradients(scene, mi.load_dict({"type": "airlight"}), keys, False, monkeypatch))
+
+
 def test_a_spot_that_lights_no_fog_has_no_fog_derivative(monkeypatch):
     """spot_floor's spot pointed up, its cone outside every camera ray's segment (the deferred light
     lights no lane: its pass is skipped): the fog's derivatives equal a traced pass's, also in the

@@ -784,14 +784,15 @@ class AnalyticBase(mi.SamplingIntegrator):
             idx, keep, n = compacted(light.mask)
             if not n:
                 continue
-            if config is None:
-                self._light_body(None, scene, light, idx, keep, ())
-                continue
-            key = RecordingKey(config, light.medium, light.light, light.pieces)
-            _, refused = self._replay("_frozen_lights", self._light_body, lambda: None, key, scene, light, idx,
-                                      keep, values, limit=4 * FROZEN_LIMIT)
-            if refused:    # (not seen: the main pass's recording would have refused first)
-                raise NotRecordable(f"a deferred light's reverse-mode pass: {refused}")
+            if config is not None and not self.backward_unfrozen_because:
+                key = RecordingKey(config, light.medium, light.light, light.pieces)
+                _, refused = self._replay("_frozen_lights", self._light_body, lambda: None, key, scene, light, idx,
+                                          keep, values, limit=4 * FROZEN_LIMIT)
+                if not refused:
+                    continue
+                # (not seen: the main pass's recording refuses first) traced, this pass and the next
+                self.backward_unfrozen_because = f"a deferred light's reverse-mode pass: {refused}"
+            self._light_body(None, scene, light, idx, keep, ())
 
     def _light_body(self, config, scene, light, idx, keep, values):
         """One deferred light's reverse-mode pass on its compacted lanes ``idx`` (``keep``: the real

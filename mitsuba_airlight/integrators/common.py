@@ -687,8 +687,8 @@ class AnalyticBase(mi.SamplingIntegrator):
 
     def _backward_pass(self, scene, sensor, seed, spp, grad_in):
         """The reverse-mode pass: the adjoint of the film (d loss / d L per camera sample), then of
-        the radiance (:meth:`_backward_radiance`). Returns the lights it deferred
-        (:class:`DeferredLight`: integrated by :meth:`_backward_lights`)."""
+        the radiance (:meth:`_backward_radiance`). Returns the lights it deferred, where it is
+        recorded (:class:`DeferredLight`: integrated by :meth:`_backward_lights`)."""
         with dr.suspend_grad():
             sensor, sampler, spp, ray, weight, pos = self._camera_samples(scene, sensor, seed, spp)
             with dr.resume_grad():
@@ -700,7 +700,8 @@ class AnalyticBase(mi.SamplingIntegrator):
                 dr.traverse(dr.ADMode.Backward)
                 adjoint = dr.grad(stand_in) * weight
                 dr.eval(adjoint)
-                self._deferred = [] if DEFER_LIGHTS else None
+                # (only where the pass is recorded: a traced pass gains nothing from tracing its lights apart)
+                self._deferred = [] if DEFER_LIGHTS and self._recording_backward else None
                 try:
                     self._backward_radiance(scene, sampler, ray, sensor.get_medium(), adjoint)
                     lights = [x.detached() for x in self._deferred or ()]
@@ -741,13 +742,13 @@ class AnalyticBase(mi.SamplingIntegrator):
             dr.traverse(dr.ADMode.Backward)
 
     # -- lights deferred from the reverse-mode pass: integrated on their compacted rays after it --
-    #: the lights the reverse-mode pass being traced deferred (None outside one)
+    #: the lights the reverse-mode pass being recorded deferred (None outside one)
     _deferred = None
     #: inside :meth:`_backward_body` (a recording of the reverse-mode pass)
     _recording_backward = False
 
     def defers(self, lm) -> bool:
-        """Whether the reverse-mode pass being traced leaves light ``lm`` to a pass of its own
+        """Whether the reverse-mode pass being recorded leaves light ``lm`` to a pass of its own
         (:meth:`deferred_stand_in`): one whose value nothing reads (:attr:`values_read`) and whose
         lit pieces its own pass finds again (no sampled visibility: its jitter is drawn from the
         pass's sampler)."""

@@ -186,13 +186,15 @@ def test_a_spot_that_lights_one_ray_is_padded(monkeypatch):
 def test_a_deferred_light_that_cannot_record_is_traced(monkeypatch):
     """Where Dr.Jit refuses a deferred light's recording (simulated), the light's pass is traced, the
     replays stop with the reason named, and the gradients are a traced pass's."""
-    replay = common.AnalyticBase._replay
+    scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=24, res_y=16)
+    integ = mi.load_dict({"type": "airlight"})
+    # (patched on the plugin's own class: a test that registers another variant re-executes
+    # common.py, whose AnalyticBase is then not the base of the llvm_ad_rgb plugin)
+    replay = type(integ)._replay
 
     def refusing(self, name, *args, **kw):
         return (None, "refused for the test") if name == "_frozen_lights" else replay(self, name, *args, **kw)
-    monkeypatch.setattr(common.AnalyticBase, "_replay", refusing)
-    scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=24, res_y=16)
-    integ = mi.load_dict({"type": "airlight"})
+    monkeypatch.setattr(type(integ), "_replay", refusing)
     keys = ["fog.sigma_t.value.value", "spot.intensity.value", "spot.to_world"]
     for _ in range(2):
         got = _gradients(scene, integ, keys, True, monkeypatch)

@@ -39,6 +39,22 @@ _LIVE = {}
 _LIVE_LIMIT = 64
 
 
+@contextlib.contextmanager
+def traversals_dropped_on_error():
+    """A scope whose new :data:`_LIVE` traversals are dropped if it raises (a scene the model refuses
+    by name): kept, they would hold that scene's media after the scene is gone, and Dr.Jit then
+    refused every later recording of other scenes, whose virtual calls over the media meet instances
+    no recording's input holds ("validate(): The frozen function included a virtual function
+    call"; ``tests/test_frozen_frames.py::test_a_refused_scene_leaves_the_next_scenes_replays``)."""
+    before = set(_LIVE)
+    try:
+        yield
+    except BaseException:
+        for k in [k for k in _LIVE if k not in before]:
+            del _LIVE[k]
+        raise
+
+
 def _reads_live(params) -> bool:
     """Every parameter of a traversal read through a handle (``value_type`` set: C++ plugins), none
     held by value as it was at the traversal (a Python plugin's ``callback.put``)."""

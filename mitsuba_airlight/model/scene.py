@@ -26,6 +26,7 @@ import numpy as np
 from mitsuba_airlight.core import angular
 from mitsuba_airlight.model.lanes import Packed, stacked
 from mitsuba_airlight.model.params import (host, host_matrix, kept_unchanged, one_render, parameter,
+                                           traversals_dropped_on_error,
                                            per_render, slot, traverse)
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
@@ -630,6 +631,10 @@ _MODEL_SERIALS = itertools.count()
 
 class SceneModel:
     def __init__(self, scene, unsupported: str = "error"):
+        with traversals_dropped_on_error():
+            self._build(scene, unsupported)
+
+    def _build(self, scene, unsupported: str):
         self.scene = scene
         #: unique for the process's lifetime (an id may be reused once a model is freed): recordings
         #: of a frame are keyed by it, since what the model decided on construction (which lights

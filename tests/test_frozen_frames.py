@@ -325,27 +325,31 @@ def test_a_preparation_record_is_dropped_with_its_integrator(monkeypatch):
     assert key not in common._PREPARED
 
 
-def test_a_refused_scene_leaves_the_next_scenes_replays():
-    """A scene the model refuses by name (a fog box inside another: media with different outsides)
-    leaves no traversal of its media behind (``params.traversals_dropped_on_error``): kept after the
-    scene is gone, they made Dr.Jit refuse every later recording of other scenes (a virtual call over
-    media no recording's input holds), so spot_floor's frames were traced."""
+def test_a_gone_scene_leaves_the_next_scenes_replays():
+    """Scenes the model refused by name or modelled with ``unsupported="ignore"`` (a fog box inside
+    another: media with different outsides), then deleted, leave no traversal of their media behind
+    (``params.fresh_traversals``): kept, they made Dr.Jit refuse every later recording of other
+    scenes (a virtual call over media no recording's input holds), so spot_floor's frames were
+    traced."""
     import gc
     from mitsuba_airlight.errors import SceneError
     from mitsuba_airlight.model.scene import SceneModel
-
     from test_light_paths import box_medium, cam, fog_box    # (the scene of its refusal test)
-    refused = mi.load_dict({"type": "scene", "outer": box_medium("outer", 0.3), "inner_m": box_medium("inner_m", 1.0),
-                            "box": fog_box("outer", (0, 0, 0), 2.0),
-                            "inner": fog_box("inner_m", (-0.5, 0, 0), 0.5, exterior="outer"),
-                            "lamp": {"type": "point", "position": [1.2, 0.0, 0.0], "intensity": 3.0},
-                            "sensor": cam()})
-    with pytest.raises(SceneError, match="different media outside them"):
-        SceneModel(refused)
-    del refused
-    gc.collect()
-    scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=24, res_y=16)
-    integ = scene.integrator()
-    for i in range(3):
-        mi.render(scene, spp=1, seed=i)
-    assert integ.frames_unfrozen_because is None and integ.frame_recordings() >= 1
+    for unsupported in ("error", "ignore"):
+        gone = mi.load_dict({"type": "scene", "outer": box_medium("outer", 0.3), "inner_m": box_medium("inner_m", 1.0),
+                             "box": fog_box("outer", (0, 0, 0), 2.0),
+                             "inner": fog_box("inner_m", (-0.5, 0, 0), 0.5, exterior="outer"),
+                             "lamp": {"type": "point", "position": [1.2, 0.0, 0.0], "intensity": 3.0},
+                             "sensor": cam()})
+        if unsupported == "error":
+            with pytest.raises(SceneError, match="different media outside them"):
+                SceneModel(gone)
+        else:
+            assert SceneModel(gone, unsupported="ignore").ignored
+        del gone
+        gc.collect()
+        scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=24, res_y=16)
+        integ = scene.integrator()
+        for i in range(3):
+            mi.render(scene, spp=1, seed=i)
+        assert integ.frames_unfrozen_because is None and integ.frame_recordings() >= 1, unsupported

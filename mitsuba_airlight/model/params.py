@@ -40,18 +40,18 @@ _LIVE_LIMIT = 64
 
 
 @contextlib.contextmanager
-def traversals_dropped_on_error():
-    """A scope whose new :data:`_LIVE` traversals are dropped if it raises (a scene the model refuses
-    by name): kept, they would hold that scene's media after the scene is gone, and Dr.Jit then
-    refused every later recording of other scenes, whose virtual calls over the media meet instances
-    no recording's input holds ("validate(): The frozen function included a virtual function
-    call"; ``tests/test_frozen_frames.py::test_a_refused_scene_leaves_the_next_scenes_replays``)."""
-    before = set(_LIVE)
+def fresh_traversals():
+    """The scope of a new scene model: the :data:`_LIVE` traversals are dropped on entry (those of
+    scenes that may be gone: as when the limit is reached), and the new ones again if it raises (a
+    scene the model refuses by name). Kept, a gone scene's traversals held its media, and Dr.Jit then
+    refused every later recording of other scenes, whose virtual calls over the media met instances
+    no recording's input holds ("validate(): The frozen function included a virtual function call";
+    ``tests/test_frozen_frames.py::test_a_gone_scene_leaves_the_next_scenes_replays``)."""
+    _LIVE.clear()
     try:
         yield
     except BaseException:
-        for k in [k for k in _LIVE if k not in before]:
-            del _LIVE[k]
+        _LIVE.clear()
         raise
 
 

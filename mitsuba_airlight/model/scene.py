@@ -26,7 +26,7 @@ import numpy as np
 from mitsuba_airlight.core import angular
 from mitsuba_airlight.model.lanes import Packed, stacked
 from mitsuba_airlight.model.params import (host, host_matrix, kept_unchanged, one_render, parameter,
-                                           traversals_dropped_on_error,
+                                           fresh_traversals,
                                            per_render, slot, traverse)
 from mitsuba_airlight.model.light_paths import LightPaths, media_boundaries
 from mitsuba_airlight.model.shadows import Occluders
@@ -631,7 +631,7 @@ _MODEL_SERIALS = itertools.count()
 
 class SceneModel:
     def __init__(self, scene, unsupported: str = "error"):
-        with traversals_dropped_on_error():
+        with fresh_traversals():
             self._build(scene, unsupported)
 
     def _build(self, scene, unsupported: str):

@@ -779,8 +779,8 @@ class AnalyticBase(mi.SamplingIntegrator):
         it lights: compacted here (the count read back), then the light's radiance and its adjoint
         (:meth:`_light_body`), replayed from a recording of its own where the pass was (``config``:
         the pass's key; ``values``: its untraversed parameters; the scene an input, for its
-        parameters). A light that lights no ray has no
-        derivative; one lit lane is padded to :data:`lanes.MIN_LANES` (its copies' adjoint zero)."""
+        parameters). A light that lights no ray has no derivative; one lit lane is padded to
+        :data:`lanes.MIN_LANES` (its copies' adjoint zero)."""
         for light in lights:
             idx, keep, n = compacted(light.mask)
             if not n:

@@ -149,7 +149,7 @@ def _lit_counts(monkeypatch):
 def test_a_spot_lights_reverse_pass_is_replayed_as_its_cone_moves(monkeypatch):
     """A spot light on compacted rays (spot_floor, the floor a closed-form occluder): the reverse pass
     defers the light (``common.DEFER_LIGHTS``) and both recordings replay. Its gradients, the pose's
-    included, equal those of passes traced without deferring while the cone turns (the lit count
+    included, equal those of traced passes (which keep the light inside them) while the cone turns (the lit count
     changes at every call) and while it lights no ray at all (turned under the floor: no derivative
     of the fog's light; the floor's own light is unaffected)."""
     scene = mi.load_file(str(SCENES / "spot_floor.xml"), res_x=24, res_y=16)
@@ -159,9 +159,7 @@ def test_a_spot_lights_reverse_pass_is_replayed_as_its_cone_moves(monkeypatch):
         values = _turned(scene, degrees)
         got = _gradients(scene, integ, SPOT, True, monkeypatch, values=values, seed=i)
         assert len(counts) == i + 1
-        monkeypatch.setattr(common, "DEFER_LIGHTS", False)
         want = _gradients(scene, mi.load_dict({"type": "airlight"}), SPOT, False, monkeypatch, values=values, seed=i)
-        monkeypatch.setattr(common, "DEFER_LIGHTS", True)
         assert _agree(got, want), (degrees, got, want)
     assert integ.backward_unfrozen_because is None
     assert integ.backward_recordings() <= 2 and integ._recordings("_frozen_lights") <= 2
@@ -176,9 +174,7 @@ def test_a_spot_that_lights_one_ray_is_padded(monkeypatch):
     counts = _lit_counts(monkeypatch)
     for i in range(3):
         got = _gradients(scene, integ, SPOT, True, monkeypatch, seed=i)
-        monkeypatch.setattr(common, "DEFER_LIGHTS", False)
         want = _gradients(scene, mi.load_dict({"type": "airlight"}), SPOT, False, monkeypatch, seed=i)
-        monkeypatch.setattr(common, "DEFER_LIGHTS", True)
         assert _agree(got, want), (got, want)
     assert counts == [1, 1, 1] and integ.backward_recordings() <= 2
 
@@ -199,7 +195,6 @@ def test_a_deferred_light_that_cannot_record_is_traced(monkeypatch):
     for _ in range(2):
         got = _gradients(scene, integ, keys, True, monkeypatch)
     assert "refused for the test" in integ.backward_unfrozen_because
-    monkeypatch.setattr(common, "DEFER_LIGHTS", False)
     assert _agree(got, _gradients(scene, mi.load_dict({"type": "airlight"}), keys, False, monkeypatch))
 
 
@@ -217,7 +212,6 @@ def test_a_spot_that_lights_no_fog_has_no_fog_derivative(monkeypatch):
     for _ in range(2):
         got = _gradients(scene, integ, keys, True, monkeypatch, values=up)
     assert counts[0] > 100 and counts[1:] == [0, 0], counts
-    monkeypatch.setattr(common, "DEFER_LIGHTS", False)
     want = _gradients(scene, mi.load_dict({"type": "airlight"}), keys, False, monkeypatch, values=up)
     for k in keys:
         assert np.all(np.isfinite(got[k])) and np.allclose(got[k], want[k], rtol=2e-5, atol=0), (k, got[k], want[k])

@@ -176,9 +176,7 @@ class AirlightIntegrator(AnalyticBase):
         # not empty, and its bound is above light_cutoff). The light's parameters are opaque, so
         # lights of one kind share one compiled kernel, and gather/scatter keep AD recording.
         for lm in singles:
-            p = lm.wide_position(n)
-            geo = lm.geometry(o, d, p)     # once for the whole batch: lit interval and bound
-            t_in, t_out = lm.lit_interval(geo, t_a, t_b, p, lm.wide_cone(n))
+            p, geo, t_in, t_out = self._cone_interval(lm, o, d, t_a, t_b)  # (geo also for the bound)
             mask = active & (t_out > t_in)
             if self.light_cutoff > 0 and not mm.lit_through(lm):   # (the bound assumes a path in mm)
                 prm = lm.light_params(wavelengths)
@@ -188,7 +186,7 @@ class AirlightIntegrator(AnalyticBase):
                 total += self.deferred_stand_in(mm, lm, _stacked(pieces, n)[0], len(pieces), o, d, t_a, t_b,
                                                 wavelengths)
                 continue
-            if self._recording_backward:
+            if self._deferred is not None:
                 # (its compaction's count, read back, would be a literal of the recording)
                 raise NotRecordable("a light on compacted rays whose radiance's value the reverse-mode pass "
                                     "reads (a camera transmittance with derivatives multiplies it)")
@@ -210,6 +208,16 @@ class AirlightIntegrator(AnalyticBase):
             return dual.Medium([dr.detach(st[0])], ss, sigma_t_ad=st)
         return dual.Medium(st, ss)
 
+    @staticmethod
+    def _cone_interval(lm, o, d, t_a, t_b):
+        """(position, closest-approach geometry, t_in, t_out) of light ``lm`` on the rays (o, d):
+        [t_a, t_b] clipped to its cone. The same trace in a segment and in its deferred pass
+        (:meth:`deferred_radiance`), so that both find the same lanes lit."""
+        n = dr.width(o)
+        p = lm.wide_position(n)
+        geo = lm.geometry(o, d, p)
+        return (p, geo) + tuple(lm.lit_interval(geo, t_a, t_b, p, lm.wide_cone(n)))
+
     def deferred_radiance(self, light, idx, ray):
         """A light deferred from the reverse-mode pass (:meth:`AnalyticBase.deferred_stand_in`) on its
         compacted lanes ``idx`` (``ray``: their rays): what :meth:`segment_radiance` integrates for it
@@ -219,11 +227,9 @@ class AirlightIntegrator(AnalyticBase):
         lm = mm.lights[light.light]
         at = lambda x: x if dr.width(x) == 1 else dr.gather(type(x), x, ray)  # noqa: E731  (t_a: a literal)
         o, d, t_a = at(light.o), at(light.d), at(light.t_a)
-        w = dr.width(idx)
-        t_b = dr.full(mi.Float, dr.inf, w) if light.t_b is None else at(light.t_b)
+        t_b = dr.full(mi.Float, dr.inf, dr.width(idx)) if light.t_b is None else at(light.t_b)
         wl = at(light.wavelengths) if dr.size_v(light.wavelengths) != 0 else light.wavelengths
-        p = lm.wide_position(w)
-        t_in, t_out = lm.lit_interval(lm.geometry(o, d, p), t_a, t_b, p, lm.wide_cone(w))
+        p, _, t_in, t_out = self._cone_interval(lm, o, d, t_a, t_b)
         pieces = self.lit_pieces(lm, o, d, t_in, t_out, mi.Bool(True), None, p)
         assert len(pieces) == light.pieces, "a deferred light's pieces differ from the pass's"
         a, b = pieces[0][1:]

@@ -648,7 +648,7 @@ class AnalyticBase(mi.SamplingIntegrator):
         if self._backward_replayed(scene, sensor, seed, spp, grad_in):
             return
         with self._host_values_read(scene):
-            self._backward_lights(scene, self._backward_pass(scene, sensor, seed, spp, grad_in))
+            self._backward_pass(scene, sensor, seed, spp, grad_in)
 
     #: why this integrator's reverse-mode passes are no longer replayed (:meth:`_backward_replayed`)
     backward_unfrozen_because = None
@@ -677,13 +677,14 @@ class AnalyticBase(mi.SamplingIntegrator):
 
     def _backward_body(self, config, scene, sensor, seed, grad_in, values):
         """What :meth:`_backward_replayed` records: the pass, the untraversed parameters read from
-        their inputs; returns its deferred lights."""
-        self._recording_backward = True
+        their inputs; returns its deferred lights (only a recorded pass defers: a traced one would
+        only trace its lights apart)."""
+        self._deferred = []
         try:
             with standing_in(config.values[-1], values):
                 return self._backward_pass(scene, sensor, seed, config.values[1], grad_in)
         finally:
-            self._recording_backward = False
+            self._deferred = None
 
     def _backward_pass(self, scene, sensor, seed, spp, grad_in):
         """The reverse-mode pass: the adjoint of the film (d loss / d L per camera sample), then of
@@ -700,13 +701,8 @@ class AnalyticBase(mi.SamplingIntegrator):
                 dr.traverse(dr.ADMode.Backward)
                 adjoint = dr.grad(stand_in) * weight
                 dr.eval(adjoint)
-                # (only where the pass is recorded: a traced pass gains nothing from tracing its lights apart)
-                self._deferred = [] if DEFER_LIGHTS and self._recording_backward else None
-                try:
-                    self._backward_radiance(scene, sampler, ray, sensor.get_medium(), adjoint)
-                    lights = [x.detached() for x in self._deferred or ()]
-                finally:
-                    self._deferred = None
+                self._backward_radiance(scene, sampler, ray, sensor.get_medium(), adjoint)
+                lights = [x.detached() for x in self._deferred or ()]
             del ray, weight, pos, sampler
             dr.eval()
         return lights
@@ -742,10 +738,9 @@ class AnalyticBase(mi.SamplingIntegrator):
             dr.traverse(dr.ADMode.Backward)
 
     # -- lights deferred from the reverse-mode pass: integrated on their compacted rays after it --
-    #: the lights the reverse-mode pass being recorded deferred (None outside one)
+    #: the lights the reverse-mode pass being recorded deferred (None outside a recording of it,
+    #: :meth:`_backward_body`)
     _deferred = None
-    #: inside :meth:`_backward_body` (a recording of the reverse-mode pass)
-    _recording_backward = False
 
     def defers(self, lm) -> bool:
         """Whether the reverse-mode pass being recorded leaves light ``lm`` to a pass of its own
@@ -774,18 +769,18 @@ class AnalyticBase(mi.SamplingIntegrator):
                                             None if unbounded else t_b, wavelengths))
         return S
 
-    def _backward_lights(self, scene, lights, config=None, values=()):
+    def _backward_lights(self, scene, lights, config, values):
         """The deferred ``lights`` (:class:`DeferredLight`) of a reverse-mode pass, each on the lanes
         it lights: compacted here (the count read back), then the light's radiance and its adjoint
-        (:meth:`_light_body`), replayed from a recording of its own where the pass was (``config``:
-        the pass's key; ``values``: its untraversed parameters; the scene an input, for its
-        parameters). A light that lights no ray has no derivative; one lit lane is padded to
+        (:meth:`_light_body`), replayed from a recording of its own (``config``: the pass's key;
+        ``values``: its untraversed parameters; the scene an input, for its parameters), traced
+        where Dr.Jit refuses it. A light that lights no ray has no derivative; one lit lane is padded to
         :data:`lanes.MIN_LANES` (its copies' adjoint zero)."""
         for light in lights:
             idx, keep, n = compacted(light.mask)
             if not n:
                 continue
-            if config is not None and not self.backward_unfrozen_because:
+            if not self.backward_unfrozen_because:
                 key = RecordingKey(config, light.medium, light.light, light.pieces)
                 _, refused = self._replay("_frozen_lights", self._light_body, lambda: None, key, scene, light, idx,
                                           keep, values, limit=4 * FROZEN_LIMIT)
